@@ -1,0 +1,297 @@
+"""Rotation parameterizations and their maps to and from unit quaternions.
+
+Each map sits next to its inverse. Shapes: quaternions ``(..., 4)`` scalar first, vectors
+``(..., 3)``, angles in radians; everything broadcasts over leading axes.
+
+Singular sets (where a map is discontinuous, so derivatives there are one-sided and the
+returned gradient is finite but not a derivative):
+
+- ``quat_to_*`` maps canonicalize to w >= 0 first, so they jump at rotation angle π (w = 0),
+  where q and -q are both canonical candidates (ties broken as in :func:`quat_canonical`).
+- ``quat_to_axis_angle``: the axis is undefined at angle 0; it is returned as ``(1, 0, 0)``.
+- ``qvec_to_quat`` / ``qvec_to_expmap``: |v| = 1 (angle π), the edge of the unit ball, where
+  ``w = sqrt(1 - |v|²)`` has an infinite derivative.
+- Euler angles: gimbal lock (middle angle 0 or π for proper sequences, ±π/2 for Tait-Bryan
+  ones), where the first and third angles are not unique; the third is then set to 0, as
+  SciPy does; and the ±π wrap of each angle.
+
+Series branches near zero angle follow jaxlie's pattern: a dtype-aware threshold selects a
+Taylor expansion, and the exact formula only ever sees safe arguments (double where).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._quaternion import (
+    _as_float,
+    _eps,
+    _quat,
+    _safe_atan2,
+    _safe_norm,
+    _vec,
+    quat_canonical,
+    quat_mul,
+)
+
+__all__ = [
+    "quat_to_qvec",
+    "qvec_to_quat",
+    "quat_to_axis_angle",
+    "axis_angle_to_quat",
+    "quat_to_expmap",
+    "expmap_to_quat",
+    "qvec_to_expmap",
+    "expmap_to_qvec",
+    "quat_to_mrp",
+    "mrp_to_quat",
+    "quat_to_euler",
+    "euler_to_quat",
+]
+
+
+# ----------------------------------------------------------------------------- quaternion vectors
+
+
+def quat_to_qvec(q: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Quaternion vector: the vector part ``(x, y, z)`` of the canonical (w >= 0) quaternion.
+
+    It lies in the closed unit ball; ``|v| = sin(θ/2)`` for rotation angle θ.
+    """
+    return quat_canonical(q)[..., 1:]
+
+
+def qvec_to_quat(v: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Inverse of :func:`quat_to_qvec`: ``(sqrt(1 - |v|²), v)``.
+
+    Points outside the unit ball are taken to have w = 0 (they are not quaternion vectors).
+    Conditioning: near |v| = 1 (angle π) a rounding error eps in v moves w by about eps/w, at
+    most sqrt(eps); that bound is the representation's, so round trips through qvec recover w
+    only to it there.
+    """
+    v = _vec(v)
+    w2 = 1 - jnp.sum(v * v, axis=-1)
+    pos = w2 > 0
+    w = jnp.where(pos, jnp.sqrt(jnp.where(pos, w2, 1)), 0)
+    return jnp.concatenate([w[..., None], v], axis=-1)
+
+
+# ----------------------------------------------------------------------------- axis-angle / expmap
+
+
+def _expmap_scale(q: Array) -> Array:
+    """For canonical unit q: θ/|v| with θ = 2·atan2(|v|, w), by a series for small |v|."""
+    w = q[..., 0]
+    v = q[..., 1:]
+    n2 = jnp.sum(v * v, axis=-1)
+    eps = _eps(q.dtype)
+    small = n2 < math.sqrt(eps)  # |v| < eps^(1/4): three series terms reach full precision
+    n = jnp.sqrt(jnp.where(small, 1, n2))
+    w_safe = jnp.where(small, w, 1)
+    x = jnp.where(small, n2, 0) / (w_safe * w_safe)
+    scale_small = (2 / w_safe) * (1 - x / 3 + x * x / 5)
+    return jnp.where(small, scale_small, 2 * jnp.arctan2(n, w) / n)
+
+
+def quat_to_axis_angle(q: ArrayLike) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
+    """Unit axis ``(..., 3)`` and angle ``(...)`` in [0, π] of the canonical quaternion.
+
+    At angle 0 the axis is undefined; it is returned as ``(1, 0, 0)`` (the talk's singularity of
+    axis-angle), with zero gradient there.
+    """
+    q = quat_canonical(q)
+    v = q[..., 1:]
+    n = _safe_norm(v)
+    pos = n > 0
+    axis = jnp.where(
+        pos[..., None], v / jnp.where(pos, n, 1)[..., None], jnp.array([1, 0, 0], q.dtype)
+    )
+    angle = 2 * _safe_atan2(n, q[..., 0])
+    return axis, angle
+
+
+def axis_angle_to_quat(axis: ArrayLike, angle: ArrayLike) -> Float[Array, "*batch 4"]:
+    """``(cos(θ/2), sin(θ/2)·axis)``; ``axis (..., 3)`` is assumed unit, ``angle (...)``."""
+    axis = _vec(axis, "axis")
+    angle = _as_float(angle)
+    half = angle / 2
+    return jnp.concatenate([jnp.cos(half)[..., None], jnp.sin(half)[..., None] * axis], axis=-1)
+
+
+def quat_to_expmap(q: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Exponential map (rotation vector) ``θ·axis`` of the canonical quaternion, |r| in [0, π].
+
+    ``r = 2·atan2(|v|, w)/|v| · v``; smooth except at θ = π (the canonical sign flip).
+    """
+    q = quat_canonical(q)
+    scale = _expmap_scale(q)
+    return scale[..., None] * q[..., 1:]
+
+
+def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Quaternion ``(cos(θ/2), sin(θ/2)/θ · r)`` of the rotation vector ``r``, θ = |r|.
+
+    Smooth for every r; not canonicalized (w < 0 for θ > π), so the round trip with
+    :func:`quat_to_expmap` holds up to the sign of q.
+    """
+    r = _vec(r, "r")
+    t2 = jnp.sum(r * r, axis=-1)
+    eps = _eps(r.dtype)
+    small = t2 < math.sqrt(eps)
+    t = jnp.sqrt(jnp.where(small, 1, t2))
+    ts = jnp.where(small, t2, 0)
+    w = jnp.where(small, 1 - ts / 8 + ts * ts / 384, jnp.cos(t / 2))
+    s = jnp.where(small, 0.5 - ts / 48 + ts * ts / 3840, jnp.sin(t / 2) / t)
+    return jnp.concatenate([w[..., None], s[..., None] * r], axis=-1)
+
+
+def qvec_to_expmap(v: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Direct map from the unit ball to the π-ball: ``v ↦ 2·arcsin(|v|)/|v| · v``.
+
+    Points with |v| >= 1 map to |r| = π (the derivative of arcsin is infinite at 1; the
+    returned gradient there is finite but one-sided).
+    """
+    v = _vec(v)
+    n2 = jnp.sum(v * v, axis=-1)
+    eps = _eps(v.dtype)
+    small = n2 < math.sqrt(eps)
+    inner = (~small) & (n2 < 1)
+    n = jnp.sqrt(jnp.where(inner, n2, 0.25))
+    big = 2 * jnp.arcsin(n) / n
+    ns = jnp.where(small, n2, 0)
+    series = 2 * (1 + ns / 6 + 3 * ns * ns / 40)
+    edge = math.pi / jnp.sqrt(jnp.where(n2 >= 1, n2, 1))
+    scale = jnp.where(small, series, jnp.where(inner, big, edge))
+    return scale[..., None] * v
+
+
+def expmap_to_qvec(r: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Inverse of :func:`qvec_to_expmap` on the π-ball: ``r ↦ sin(|r|/2)/|r| · r``.
+
+    For |r| > π this is the quaternion vector of the same rotation (w >= 0 canonical).
+    """
+    return quat_to_qvec(expmap_to_quat(r))
+
+
+# ----------------------------------------------------------------------------- MRP
+
+
+def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Modified Rodrigues parameters ``v / (1 + w)`` = ``tan(θ/4)·axis`` of the canonical q.
+
+    |p| <= 1; this is SciPy's ``as_mrp`` and PhysX's swing parameterization.
+    """
+    q = quat_canonical(q)
+    return q[..., 1:] / (1 + q[..., :1])
+
+
+def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere."""
+    p = _vec(p, "p")
+    p2 = jnp.sum(p * p, axis=-1, keepdims=True)
+    return jnp.concatenate([1 - p2, 2 * p], axis=-1) / (1 + p2)
+
+
+# ----------------------------------------------------------------------------- Euler angles
+
+_AXES = "xyz"
+
+
+def _parse_seq(seq: str) -> tuple[bool, tuple[int, int, int]]:
+    """Returns (extrinsic, axis indices in the user's order)."""
+    if not isinstance(seq, str) or len(seq) != 3:
+        raise ValueError(f"seq must be a 3-letter string such as 'XYZ' or 'xyz', got {seq!r}")
+    if seq.isupper():
+        extrinsic = False
+    elif seq.islower():
+        extrinsic = True
+    else:
+        raise ValueError(
+            f"seq must be all upper case (intrinsic) or all lower case (extrinsic), got {seq!r}"
+        )
+    low = seq.lower()
+    if any(c not in _AXES for c in low):
+        raise ValueError(f"seq may only contain the letters x, y, z, got {seq!r}")
+    if low[0] == low[1] or low[1] == low[2]:
+        raise ValueError(f"seq must not repeat an axis in consecutive positions, got {seq!r}")
+    return extrinsic, tuple(_AXES.index(c) for c in low)
+
+
+def _wrap_pi(a: Array) -> Array:
+    return jnp.where(a < -math.pi, a + 2 * math.pi, jnp.where(a > math.pi, a - 2 * math.pi, a))
+
+
+def quat_to_euler(q: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 3"]:
+    """Euler angles ``(..., 3)``, in the order of ``seq``, as in SciPy's ``as_euler``.
+
+    ``seq``: 3 letters from x, y, z; upper case intrinsic (rotating axes, ``"XYZ"``: the rotation
+    is R_X(a) R_Y(b) R_Z(c)), lower case extrinsic (fixed axes, ``"xyz"``: R_z(c) R_y(b) R_x(a)).
+    Ranges: first and third angle in [-π, π]; the middle in [0, π] for proper sequences
+    (``"ZXZ"``) and in [-π/2, π/2] for Tait-Bryan ones (``"XYZ"``).
+
+    Method: the direct quaternion-to-Euler formula of Bernardes & Viollet (2022), in the form
+    SciPy uses. At gimbal lock (middle angle within ``eps`` of its limits) the third angle is set
+    to 0 and the first carries the whole rotation, so the result is a valid solution; gradients
+    there are finite (double-where guarded ``atan2``/``hypot``).
+    """
+    extrinsic, (i, j, k) = _parse_seq(seq)
+    q = _quat(q)
+    if not extrinsic:
+        i, k = k, i
+    symmetric = i == k
+    if symmetric:
+        k = 3 - i - j
+    sign = (i - j) * (j - k) * (k - i) // 2
+    w = q[..., 0]
+    qi, qj, qk = q[..., 1 + i], q[..., 1 + j], q[..., 1 + k]
+    if symmetric:
+        a, b, c, d = w, qi, qj, qk * sign
+    else:
+        a, b, c, d = w - qj, qi + qk * sign, qj + w, qk * sign - qi
+    n_ab = _safe_norm(jnp.stack([a, b], -1))
+    n_cd = _safe_norm(jnp.stack([c, d], -1))
+    middle = 2 * _safe_atan2(n_cd, n_ab)
+    eps = _eps(q.dtype)
+    lock0 = n_cd <= eps * n_ab
+    lock_pi = (n_ab <= eps * n_cd) & ~lock0
+    half_sum = _safe_atan2(jnp.where(lock_pi, 0, b), jnp.where(lock_pi, 1, a))
+    half_diff = _safe_atan2(jnp.where(lock0, 0, d), jnp.where(lock0, 1, c))
+    first_i, third_i = (0, 2) if extrinsic else (2, 0)
+    regular = [None, middle, None]
+    regular[first_i] = half_sum - half_diff
+    regular[third_i] = half_sum + half_diff
+    locked_first = jnp.where(lock0, 2 * half_sum, 2 * half_diff * (-1 if extrinsic else 1))
+    lock = lock0 | lock_pi
+    angles = [
+        jnp.where(lock, locked_first, regular[0]),
+        middle,
+        jnp.where(lock, 0, regular[2]),
+    ]
+    if not symmetric:
+        angles[third_i] = angles[third_i] * sign
+        angles[1] = angles[1] - math.pi / 2
+    return jnp.stack([_wrap_pi(x) for x in angles], axis=-1)
+
+
+def euler_to_quat(angles: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 4"]:
+    """Quaternion of Euler ``angles (..., 3)`` (radians, in the order of ``seq``).
+
+    Same conventions as :func:`quat_to_euler` and SciPy's ``from_euler``; the product of the
+    three elementary quaternions, not canonicalized (smooth in the angles).
+    """
+    extrinsic, axes = _parse_seq(seq)
+    angles = _vec(angles, "angles")
+    half = angles / 2
+    c, s = jnp.cos(half), jnp.sin(half)
+    elems = []
+    for n, ax in enumerate(axes):
+        parts = [c[..., n]] + [s[..., n] if m == ax else jnp.zeros_like(s[..., n]) for m in range(3)]
+        elems.append(jnp.stack(parts, axis=-1))
+    if extrinsic:
+        out = quat_mul(elems[2], quat_mul(elems[1], elems[0]))
+    else:
+        out = quat_mul(elems[0], quat_mul(elems[1], elems[2]))
+    return out

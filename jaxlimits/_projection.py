@@ -1,0 +1,308 @@
+"""Closest point of an elliptical disk / solid ellipsoid, by safeguarded Newton, with implicit
+gradients.
+
+For a point p outside the ellipse (ellipsoid) with semi-axes r_i, the closest boundary point is
+``c_i = r_i² p_i / (r_i² + t*)`` where t* > 0 is the root of the secular function
+
+    F(t) = Σ_i A_i(t) − 1,    A_i(t) = (r_i p_i / (r_i² + t))².
+
+Solver (see ../shared/NUMERICS.md for the measurements behind it): Newton on *concave increasing
+transforms* of F, whose Newton steps from the left never pass the root, so the iteration is
+monotone and cannot reach the pole t = −min r². Each step takes the largest of the safe steps
+of the transforms, one per non-empty subset I of the axes,
+
+    Ψ_I(t) = (Σ_{i∈I} A_i)^(−1/2) − (1 − Σ_{j∉I} A_j)^(−1/2)
+
+(Ψ_all = S^(−1/2) − 1 with S = Σ A_i; Ψ_{i} is linear in t when only axis i carries weight), each
+valid where its square roots are, clipped to the bracket [lo, hi] with
+lo = max(0, max_i(r_i|p_i| − r_i²)) and hi = |r ∘ p|. The first step is taken from hi: from the
+right, every concave step lands left of the root, so the largest is the best start.
+
+A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop); the default
+counts were chosen from the worst case measured by ``experiments.bench_projection`` on the hard
+sets (eccentricity to 1e-3, points 1e3–1e12 radii away, on axes, near the boundary).
+
+Gradients: ``t*`` has a ``custom_jvp`` from the implicit function theorem,
+``dt = −(∂F/∂p·dp + ∂F/∂r·dr) / ∂F/∂t``; ``c`` is then differentiated by ordinary autodiff, so
+both forward and reverse mode work w.r.t. the point and the radii, and nothing is
+differentiated through the iterations. Inside points (``Σ (p_i/r_i)² <= 1``) are returned
+unchanged (Jacobian I); the solver sees a dummy outside point for them (double where).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._quaternion import _as_float
+
+__all__ = [
+    "project_ellipse",
+    "project_ellipsoid",
+    "project_ellipse_warm",
+    "project_ellipsoid_warm",
+    "projection_stats",
+    "project_optimistix",
+    "default_steps",
+]
+
+# Fixed Newton step counts (after the first step from hi), by (dimension, dtype): the smallest
+# count that reached the rounding floor on 10^6 hard-set points (6, 8, 11, 13; measured by
+# experiments.bench_projection) plus one step of margin.
+_STEPS = {(2, "float32"): 7, (2, "float64"): 9, (3, "float32"): 12, (3, "float64"): 14}
+
+
+def default_steps(dim: int, dtype) -> int:
+    """Fixed Newton step count used by :func:`project_ellipse` (dim 2) / ellipsoid (dim 3)."""
+    name = jnp.dtype(dtype).name
+    return _STEPS[(dim, "float64" if name == "float64" else "float32")]
+
+
+def _subsets(n: int) -> list[tuple[int, ...]]:
+    return [s for k in range(1, n + 1) for s in itertools.combinations(range(n), k)]
+
+
+def _bounds(pa: list[Array], r: list[Array]) -> tuple[Array, Array]:
+    rp = [ri * pi for ri, pi in zip(r, pa)]
+    lo = functools.reduce(jnp.maximum, [x - ri * ri for x, ri in zip(rp, r)])
+    lo = jnp.maximum(lo, 0)
+    m = functools.reduce(jnp.maximum, rp)
+    m_safe = jnp.where(m > 0, m, 1)
+    hi = m_safe * jnp.sqrt(sum((x / m_safe) ** 2 for x in rp))  # no overflow for huge p
+    return lo, jnp.maximum(hi, lo)
+
+
+def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Array:
+    """One safeguarded max-of-concave-transforms Newton step (forward only).
+
+    With w_I = Σ_I A_i/(r_i² + t): dΨ_I/dt = g·w_I/S_I + h·w_O/(1 − S_O), where g = S_I^(−1/2),
+    h = (1 − S_O)^(−1/2); written this way nothing overflows when S_I is tiny.
+    """
+    n = len(pa)
+    den = [ri * ri + t for ri in r]
+    a = [(ri * pi / di) ** 2 for ri, pi, di in zip(r, pa, den)]
+    wa = [ai / di for ai, di in zip(a, den)]
+    eps = jnp.finfo(t.dtype).eps
+    tiny = jnp.finfo(t.dtype).tiny
+    best = jnp.full_like(t, -jnp.inf)
+    for sub in _subsets(n):
+        rest = [j for j in range(n) if j not in sub]
+        si = sum(a[i] for i in sub)
+        valid = si > tiny
+        si_s = jnp.where(valid, si, 1)
+        g = jax.lax.rsqrt(si_s)
+        dpsi = g * sum(wa[i] for i in sub) / si_s
+        if rest:
+            om = 1 - sum(a[j] for j in rest)
+            ok = om > eps
+            valid = valid & ok
+            om_s = jnp.where(ok, om, 1)
+            h = jax.lax.rsqrt(om_s)
+            psi = g - h
+            dpsi = dpsi + h * sum(wa[j] for j in rest) / om_s
+        else:
+            psi = g - 1
+        valid = valid & (dpsi > 0)
+        step = -psi / jnp.where(valid, dpsi, 1)
+        best = jnp.maximum(best, jnp.where(valid, step, -jnp.inf))
+    best = jnp.where(jnp.isneginf(best), 0, best)
+    return jnp.clip(t + best, lo, hi)
+
+
+def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
+    lo, hi = _bounds(pa, r)
+    if t0 is None:
+        t = _step(hi, pa, r, lo, hi)
+    else:
+        t = jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi)
+    return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r, lo, hi), t)
+
+
+def _secular(t: Array, p: list[Array], r: list[Array]) -> Array:
+    return sum((ri * pi / (ri * ri + t)) ** 2 for ri, pi in zip(r, p)) - 1
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _root(p: tuple, r: tuple, t0: Array | None, n_steps: int) -> Array:
+    return _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
+
+
+@_root.defjvp
+def _root_jvp(n_steps, primals, tangents):
+    p, r, t0 = primals
+    dp, dr, _ = tangents
+    t = _root(p, r, t0, n_steps)
+    _, df = jax.jvp(lambda p_, r_: _secular(t, list(p_), list(r_)), (p, r), (dp, dr))
+    ft = sum(-2 * (ri * pi / (ri * ri + t)) ** 2 / (ri * ri + t) for ri, pi in zip(r, p))
+    return t, -df / ft
+
+
+def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None):
+    point = _as_float(point)
+    radii = _as_float(radii)
+    dtype = jnp.result_type(point, radii)
+    point, radii = point.astype(dtype), radii.astype(dtype)
+    n = point.shape[-1] if point.ndim else 0
+    if point.ndim == 0 or radii.ndim == 0 or point.shape[-1] != radii.shape[-1] or n not in (2, 3):
+        raise ValueError(
+            f"point and radii must have shapes (..., {n if n in (2, 3) else '2 or 3'}), got "
+            f"{tuple(point.shape)} and {tuple(radii.shape)}"
+        )
+    shape = jnp.broadcast_shapes(point.shape, radii.shape)
+    point, radii = jnp.broadcast_to(point, shape), jnp.broadcast_to(radii, shape)
+    if n_steps is None:
+        n_steps = default_steps(n, dtype)
+    p = [point[..., i] for i in range(n)]
+    r = [radii[..., i] for i in range(n)]
+    s0 = sum((pi / ri) ** 2 for pi, ri in zip(p, r))
+    outside = s0 > 1
+    # Double where: the solver and its tangent only ever see outside points.
+    ps = tuple(jnp.where(outside, pi, 2 * ri) for pi, ri in zip(p, r))
+    if t0 is not None:
+        t0 = jax.lax.stop_gradient(jnp.broadcast_to(_as_float(t0).astype(dtype), shape[:-1]))
+    t = _root(ps, tuple(r), t0, n_steps)
+    c = [ri * ri * pi / (ri * ri + t) for ri, pi in zip(r, ps)]
+    # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
+    # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
+    sc = sum((ci / ri) ** 2 for ci, ri in zip(c, r))
+    fix = jax.lax.stop_gradient(jnp.where(sc > 1, jax.lax.rsqrt(jnp.where(sc > 1, sc, 1)), 1))
+    c = [jnp.where(outside, ci * fix, pi) for ci, pi in zip(c, p)]
+    valid = functools.reduce(jnp.logical_and, [ri > 0 for ri in r])
+    out = jnp.where(valid[..., None], jnp.stack(c, axis=-1), jnp.nan)
+    t = jnp.where(outside & valid, t, jnp.where(valid, 0, jnp.nan))
+    return out, t
+
+
+def project_ellipse(
+    point: ArrayLike, radii: ArrayLike, *, n_steps: int | None = None
+) -> Float[Array, "*batch 2"]:
+    """Closest point of the closed elliptical disk ``Σ (c_i/r_i)² <= 1``.
+
+    Args:
+        point: ``(..., 2)``.
+        radii: ``(..., 2)`` semi-axes, > 0 (non-positive radii give NaN). Broadcasts with point.
+        n_steps: Newton steps after the first; default per dtype (:func:`default_steps`).
+
+    Returns:
+        ``(..., 2)``: ``point`` itself if inside or on the boundary, else the closest boundary
+        point. Differentiable in point and radii (implicit), finite gradients everywhere.
+    """
+    return _project(point, radii, None, n_steps)[0]
+
+
+def project_ellipsoid(
+    point: ArrayLike, radii: ArrayLike, *, n_steps: int | None = None
+) -> Float[Array, "*batch 3"]:
+    """Closest point of the solid ellipsoid ``Σ (c_i/r_i)² <= 1``; as :func:`project_ellipse`
+    with ``(..., 3)`` shapes."""
+    return _project(point, radii, None, n_steps)[0]
+
+
+def project_ellipse_warm(
+    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 2
+) -> tuple[Float[Array, "*batch 2"], Float[Array, "*batch"]]:
+    """Incremental ("warm-started") projection for smooth animation.
+
+    Starts Newton from the previous frame's multiplier ``t_prev (...)`` (clipped into the
+    current bracket; pass ``jnp.inf`` or NaN for "no previous frame") and takes a fixed
+    ``n_steps``. Returns ``(c, t)``; feed ``t`` to the next frame, e.g. as the carry of
+    ``jax.lax.scan``. When the point moves little between frames, 1–2 steps reach full
+    precision; the result is always inside or on the boundary. Gradients use the implicit
+    formula at the returned t (exact once converged); ``t_prev`` gets no gradient.
+    """
+    return _project(point, radii, jnp.asarray(t_prev), n_steps)
+
+
+def project_ellipsoid_warm(
+    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 2
+) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
+    """3D version of :func:`project_ellipse_warm`."""
+    return _project(point, radii, jnp.asarray(t_prev), n_steps)
+
+
+def projection_stats(
+    point: ArrayLike, radii: ArrayLike, *, max_steps: int = 200
+) -> tuple[Array, Array, Array]:
+    """Benchmark helper (not for the hot path): runs the same iteration until t stops moving.
+
+    Returns ``(c, t, steps)`` where ``steps (...)`` counts the Newton steps after the first one
+    from hi that still increase t by more than ``16 eps (min r² + t)`` (the iteration is monotone,
+    so the first that does not marks convergence), capped at ``max_steps``. Inside points: 0.
+    """
+    point = _as_float(point)
+    radii = _as_float(radii).astype(point.dtype)
+    shape = jnp.broadcast_shapes(point.shape, radii.shape)
+    point, radii = jnp.broadcast_to(point, shape), jnp.broadcast_to(radii, shape)
+    n = shape[-1]
+    p = [point[..., i] for i in range(n)]
+    r = [radii[..., i] for i in range(n)]
+    outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1
+    pa = [jnp.abs(jnp.where(outside, pi, 2 * ri)) for pi, ri in zip(p, r)]
+    lo, hi = _bounds(pa, r)
+    eps = jnp.finfo(point.dtype).eps
+    t1 = _step(hi, pa, r, lo, hi)
+    dmin = functools.reduce(jnp.minimum, [ri * ri for ri in r])
+
+    def cond(state):
+        _, _, k, done = state
+        return (k < max_steps) & ~jnp.all(done)
+
+    def body(state):
+        t, steps, k, done = state
+        tn = _step(t, pa, r, lo, hi)
+        # The iteration is monotone from the left, so a step that does not increase t by more
+        # than rounding noise (16 eps (min r² + t), measured) has converged.
+        moved = (tn - t) > 16 * eps * (dmin + t)
+        done = done | ~moved
+        steps = steps + jnp.where(done, 0, 1)
+        return tn, steps, k + 1, done
+
+    init = (t1, jnp.zeros(t1.shape, jnp.int32), 0, ~outside)
+    t, steps, _, _ = jax.lax.while_loop(cond, body, init)
+    # A step that moved counts; the final step that did not move does not.
+    c = jnp.stack([jnp.where(outside, ri * ri * pi / (ri * ri + t), pi) for ri, pi in zip(r, p)], -1)
+    return c, jnp.where(outside, t, 0), steps
+
+
+def project_optimistix(point: ArrayLike, radii: ArrayLike, *, rtol=None, atol=None, max_steps=256):
+    """Cross-check route: the same projection by ``optimistix.root_find(optx.Newton,
+    adjoint=ImplicitAdjoint)`` on ``H(t) = S(t)^(−1/2) − 1`` from the lower bound, one example
+    at a time (``point (n,)``, ``radii (n,)``; vmap for batches). Returns ``(c, steps)``.
+    """
+    import optimistix as optx
+
+    point = _as_float(point)
+    radii = _as_float(radii).astype(point.dtype)
+    if point.ndim != 1 or radii.shape != point.shape:
+        raise ValueError(
+            f"project_optimistix takes one example: point (n,), radii (n,); got "
+            f"{tuple(point.shape)} and {tuple(radii.shape)}"
+        )
+    eps = jnp.finfo(point.dtype).eps
+    rtol = 4 * eps if rtol is None else rtol
+    atol = 4 * eps if atol is None else atol
+    outside = jnp.sum((point / radii) ** 2) > 1
+    ps = jnp.where(outside, point, 2 * radii)
+    lo, _ = _bounds([jnp.abs(x) for x in ps], [x for x in radii])
+
+    def fn(t, args):
+        p_, r_ = args
+        s = jnp.sum((r_ * p_ / (r_ * r_ + t)) ** 2)
+        return jax.lax.rsqrt(s) - 1
+
+    sol = optx.root_find(
+        fn,
+        optx.Newton(rtol=rtol, atol=atol),
+        lo,
+        args=(ps, radii),
+        adjoint=optx.ImplicitAdjoint(),
+        max_steps=max_steps,
+        throw=False,
+    )
+    t = sol.value
+    c = jnp.where(outside, radii * radii * ps / (radii * radii + t), point)
+    return c, sol.stats["num_steps"]

@@ -1,0 +1,156 @@
+"""Quaternion algebra.
+
+Quaternions are ``(..., 4)`` arrays, scalar first ``(w, x, y, z)``; vectors are ``(..., 3)``.
+Every function broadcasts over leading axes. Unless a docstring says otherwise the input is
+assumed to be a unit quaternion; nothing here normalizes silently.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+__all__ = [
+    "quat_mul",
+    "quat_conj",
+    "quat_normalize",
+    "quat_canonical",
+    "quat_rotate",
+    "quat_angle",
+    "quat_from_xyzw",
+    "quat_to_xyzw",
+    "quat_identity",
+]
+
+
+def _check_last(x: Array, n: int, name: str) -> None:
+    """Trace-time shape check: the trailing axis of ``name`` must be ``n``."""
+    if x.ndim == 0 or x.shape[-1] != n:
+        raise ValueError(f"{name} must have shape (..., {n}), got shape {tuple(x.shape)}")
+
+
+def _as_float(x: ArrayLike) -> Array:
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def _quat(q: ArrayLike, name: str = "q") -> Array:
+    q = _as_float(q)
+    _check_last(q, 4, name)
+    return q
+
+
+def _vec(v: ArrayLike, name: str = "v") -> Array:
+    v = _as_float(v)
+    _check_last(v, 3, name)
+    return v
+
+
+def _eps(dtype) -> float:
+    return float(jnp.finfo(dtype).eps)
+
+
+def _safe_norm(v: Array, axis: int = -1) -> Array:
+    """Euclidean norm whose gradient at exactly zero is zero instead of NaN (double where)."""
+    n2 = jnp.sum(v * v, axis=axis)
+    pos = n2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1)), 0)
+
+
+def _safe_atan2(y: Array, x: Array) -> Array:
+    """``atan2`` whose gradient at ``(0, 0)`` is zero instead of NaN; value there is 0."""
+    zero = (x == 0) & (y == 0)
+    return jnp.where(zero, 0, jnp.arctan2(jnp.where(zero, 0, y), jnp.where(zero, 1, x)))
+
+
+def quat_identity(shape: tuple[int, ...] = (), dtype=None) -> Float[Array, "*batch 4"]:
+    """Identity quaternions ``(1, 0, 0, 0)`` of the given batch shape."""
+    dtype = dtype or jnp.result_type(float)
+    return jnp.zeros((*shape, 4), dtype).at[..., 0].set(1)
+
+
+def quat_mul(p: ArrayLike, q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Hamilton product ``p ⊗ q`` (apply ``q`` first, then ``p``)."""
+    p, q = _quat(p, "p"), _quat(q, "q")
+    pw, px, py, pz = (p[..., i] for i in range(4))
+    qw, qx, qy, qz = (q[..., i] for i in range(4))
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion."""
+    q = _quat(q)
+    return q * jnp.array([1, -1, -1, -1], q.dtype)
+
+
+def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """``q / |q|``. A zero or non-finite quaternion gives NaN (never raises)."""
+    q = _quat(q)
+    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
+    ok = (n2 > 0) & jnp.isfinite(n2)
+    safe = jnp.where(ok, q, jnp.array([1, 0, 0, 0], q.dtype))
+    out = safe / jnp.sqrt(jnp.sum(safe * safe, axis=-1, keepdims=True))
+    return jnp.where(ok, out, jnp.nan)
+
+
+def _canonical_sign(q: Array) -> Array:
+    """+1 or -1 so that ``sign * q`` has w > 0, or, where w == 0, the first nonzero of
+    (x, y, z) positive. This makes ``canonical(q) == canonical(-q)`` exactly, also at w = 0."""
+    w, x, y, z = (q[..., i] for i in range(4))
+    s = jnp.where(z < 0, -1, 1)
+    s = jnp.where(y != 0, jnp.where(y < 0, -1, 1), s)
+    s = jnp.where(x != 0, jnp.where(x < 0, -1, 1), s)
+    s = jnp.where(w != 0, jnp.where(w < 0, -1, 1), s)
+    return s.astype(q.dtype)
+
+
+def quat_canonical(q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """The representative with w >= 0 of the double cover {q, -q}.
+
+    Ties at w == 0 (rotations by exactly π) are broken by the first nonzero of (x, y, z), so
+    ``quat_canonical(q) == quat_canonical(-q)`` holds everywhere. The map is discontinuous only
+    at w == 0, where the sign flips.
+    """
+    q = _quat(q)
+    return q * _canonical_sign(q)[..., None]
+
+
+def quat_rotate(q: ArrayLike, v: ArrayLike) -> Float[Array, "*batch 3"]:
+    """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``: ``q ⊗ (0, v) ⊗ q*``."""
+    q, v = _quat(q), _vec(v)
+    w = q[..., :1]
+    u = q[..., 1:]
+    uv = jnp.cross(u, v)
+    return v + 2 * (w * uv + jnp.cross(u, uv))
+
+
+def quat_angle(q: ArrayLike) -> Float[Array, "*batch"]:
+    """Rotation angle in [0, π]: ``2·atan2(|v|, |w|)`` (same for q and -q).
+
+    The angle is a cone-like (non-differentiable) function at the identity; there the
+    returned gradient is zero, elsewhere it is exact.
+    """
+    q = _quat(q)
+    return 2 * _safe_atan2(_safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
+
+
+def quat_from_xyzw(q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Scalar-last ``(x, y, z, w)`` (SciPy, ROS, Eigen's storage) to scalar-first."""
+    q = _quat(q)
+    return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def quat_to_xyzw(q: ArrayLike) -> Float[Array, "*batch 4"]:
+    """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)``."""
+    q = _quat(q)
+    return jnp.concatenate([q[..., 1:], q[..., :1]], axis=-1)

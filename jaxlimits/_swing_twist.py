@@ -1,0 +1,136 @@
+"""Swing-twist decomposition and 1-DoF angle clamping.
+
+For a unit twist axis a and q = (w, v), the twist is the normalized projection of q onto the
+rotations about a, ``twist = (w, (v·a) a) / sqrt(w² + (v·a)²)``, and the swing is the rest:
+``q = swing ⊗ twist`` (:func:`swing_twist`) or ``q = twist ⊗ swing`` (:func:`twist_swing`).
+The swing is a rotation about an axis perpendicular to a.
+
+Singular set: ``w = v·a = 0`` (a swing by exactly π), where the twist is undefined. There
+(to within ``|(w, v·a)| <= eps``, so that the recomposition error stays at rounding level)
+twist = identity and swing = q, and gradients are finite (double where).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._quaternion import _as_float, _eps, _quat, quat_conj, quat_mul
+
+__all__ = ["swing_twist", "twist_swing", "clamp_angle"]
+
+_NAMED = {"x": 0, "y": 1, "z": 2}
+
+
+def _axis_spec(twist_axis, dtype) -> int | Array:
+    """A named axis ('x', 'y', 'z' or 0, 1, 2) as an index, else a unit 3-vector array."""
+    if isinstance(twist_axis, str):
+        if twist_axis.lower() not in _NAMED:
+            raise ValueError(f"twist_axis must be 'x', 'y', 'z' or a unit 3-vector, got {twist_axis!r}")
+        return _NAMED[twist_axis.lower()]
+    if isinstance(twist_axis, int) and not isinstance(twist_axis, bool):
+        if twist_axis not in (0, 1, 2):
+            raise ValueError(f"twist_axis index must be 0, 1 or 2, got {twist_axis!r}")
+        return twist_axis
+    a = jnp.asarray(twist_axis, dtype)
+    if a.shape != (3,):
+        raise ValueError(f"twist_axis must have shape (3,), got shape {tuple(a.shape)}")
+    return a
+
+
+def _twist_parts(q: Array, axis: int | Array) -> tuple[Array, Array, Array, Array]:
+    """(tw, tp, n, sing): the normalized twist (tw, tp) about the axis, n = |(w, v·a)|."""
+    w = q[..., 0]
+    p = q[..., 1 + axis] if isinstance(axis, int) else jnp.sum(q[..., 1:] * axis, axis=-1)
+    n2 = w * w + p * p
+    eps = _eps(q.dtype)
+    sing = n2 <= eps * eps
+    n = jnp.sqrt(jnp.where(sing, 1, n2))
+    tw = jnp.where(sing, 1, w / n)
+    tp = jnp.where(sing, 0, p / n)
+    return tw, tp, n, sing
+
+
+def _twist_quat(tw: Array, tp: Array, axis: int | Array) -> Array:
+    if isinstance(axis, int):
+        cols = [tw] + [tp if m == axis else jnp.zeros_like(tp) for m in range(3)]
+        return jnp.stack(cols, axis=-1)
+    return jnp.concatenate([tw[..., None], tp[..., None] * axis], axis=-1)
+
+
+def _decompose(q: Array, axis: int | Array, swing_first: bool) -> tuple[Array, Array]:
+    tw, tp, n, sing = _twist_parts(q, axis)
+    twist = _twist_quat(tw, tp, axis)
+    if isinstance(axis, int):
+        # Closed form of q ⊗ conj(twist) (or conj(twist) ⊗ q): the swing's component along
+        # the twist axis is exactly zero and its scalar part is exactly n.
+        j, k = (axis + 1) % 3, (axis + 2) % 3
+        w, vj, vk = q[..., 0], q[..., 1 + j], q[..., 1 + k]
+        p = q[..., 1 + axis]
+        sgn = 1 if swing_first else -1
+        sj = (w * vj - sgn * p * vk) / n
+        sk = (w * vk + sgn * p * vj) / n
+        cols = [None] * 4
+        cols[0] = n
+        cols[1 + axis] = jnp.zeros_like(n)
+        cols[1 + j] = sj
+        cols[1 + k] = sk
+        swing = jnp.where(sing[..., None], q, jnp.stack(cols, axis=-1))
+    elif swing_first:
+        swing = quat_mul(q, quat_conj(twist))
+    else:
+        swing = quat_mul(quat_conj(twist), q)
+    return swing, twist
+
+
+def swing_twist(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
+    """Decompose unit ``q (..., 4)`` as ``q = swing ⊗ twist``.
+
+    Args:
+        q: unit quaternions ``(..., 4)``, scalar first.
+        twist_axis: ``"x"``, ``"y"``, ``"z"`` (fast closed form) or a unit 3-vector.
+
+    Returns:
+        ``(swing, twist)``, both ``(..., 4)``: twist a rotation about ``twist_axis`` with the sign
+        of q's w (so twist angle in [-π, π] when q is canonical), swing about an axis
+        perpendicular to it with scalar part >= 0. At the 180° swing singularity (see module
+        docstring) twist = identity, swing = q.
+    """
+    q = _quat(q)
+    return _decompose(q, _axis_spec(twist_axis, q.dtype), swing_first=True)
+
+
+def twist_swing(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
+    """Decompose unit ``q (..., 4)`` as ``q = twist ⊗ swing``; returns ``(twist, swing)``.
+
+    The twist is the same as in :func:`swing_twist`; the swing differs (it is the swing of the
+    other order, rotated by the twist). Same singular set and conventions.
+    """
+    q = _quat(q)
+    swing, twist = _decompose(q, _axis_spec(twist_axis, q.dtype), swing_first=False)
+    return twist, swing
+
+
+def clamp_angle(theta: ArrayLike, lower: ArrayLike, upper: ArrayLike) -> Float[Array, "*batch"]:
+    """Clamp angles on the circle to the arc [lower, upper] (radians, broadcasting).
+
+    Requires ``lower <= upper <= lower + 2π``. An angle inside the arc (modulo 2π) is returned as
+    the representative in [lower, upper] (``theta`` itself when ``lower <= theta <= upper``); an
+    angle outside goes to the end nearest *by angle* on the circle. (Clamping sin(θ/2), as some
+    engines do, sends some angles to the far end.) Exactly opposite the arc's midpoint the
+    lower end is chosen. Differentiable: gradient 1 inside, 0 outside.
+    """
+    theta, lower, upper = (_as_float(x) for x in (theta, lower, upper))
+    two_pi = 2 * math.pi
+    d = jnp.mod(theta - lower, two_pi)  # in [0, 2π)
+    width = upper - lower
+    inside_wrapped = d <= width
+    dist_upper = d - width
+    dist_lower = two_pi - d
+    wrapped = lower + d
+    outside = jnp.where(dist_upper < dist_lower, upper, lower)
+    out = jnp.where(inside_wrapped, wrapped, outside)
+    direct = (theta >= lower) & (theta <= upper)
+    return jnp.where(direct, theta, out)
