@@ -15,6 +15,13 @@ from ._maps import quat_to_mrp as quat_to_mrp
 from ._maps import quat_to_qvec as quat_to_qvec
 from ._maps import qvec_to_expmap as qvec_to_expmap
 from ._maps import qvec_to_quat as qvec_to_quat
+from ._projection import default_steps as default_steps
+from ._projection import project_ellipse as project_ellipse
+from ._projection import project_ellipse_warm as project_ellipse_warm
+from ._projection import project_ellipsoid as project_ellipsoid
+from ._projection import project_ellipsoid_warm as project_ellipsoid_warm
+from ._projection import project_optimistix as project_optimistix
+from ._projection import projection_stats as projection_stats
 from ._quaternion import quat_angle as quat_angle
 from ._quaternion import quat_canonical as quat_canonical
 from ._quaternion import quat_conj as quat_conj

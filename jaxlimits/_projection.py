@@ -22,9 +22,10 @@ A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop);
 counts were chosen from the worst case measured by ``experiments.bench_projection`` on the hard
 sets (eccentricity to 1e-3, points 1e3–1e12 radii away, on axes, near the boundary).
 
-Gradients: ``t*`` has a ``custom_jvp`` from the implicit function theorem,
-``dt = −(∂F/∂p·dp + ∂F/∂r·dr) / ∂F/∂t``; ``c`` is then differentiated by ordinary autodiff, so
-both forward and reverse mode work w.r.t. the point and the radii, and nothing is
+Gradients: ``(c, t*)`` has a ``custom_jvp`` from the implicit function theorem,
+``dt = −(∂F/∂p·dp + ∂F/∂r·dr) / ∂F/∂t`` and the chain rule for c (arranged so that nothing
+overflows for points 1e19 radii away in float32); it is linear in the tangents, so JAX
+transposes it for reverse mode. Both modes work w.r.t. the point and the radii, and nothing is
 differentiated through the iterations. Inside points (``Σ (p_i/r_i)² <= 1``) are returned
 unchanged (Jacobian I); the solver sees a dummy outside point for them (double where).
 """
@@ -122,23 +123,31 @@ def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> A
     return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r, lo, hi), t)
 
 
-def _secular(t: Array, p: list[Array], r: list[Array]) -> Array:
-    return sum((ri * pi / (ri * ri + t)) ** 2 for ri, pi in zip(r, p)) - 1
-
-
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _root(p: tuple, r: tuple, t0: Array | None, n_steps: int) -> Array:
-    return _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
+def _outside(p: tuple, r: tuple, t0: Array | None, n_steps: int) -> tuple[tuple, Array]:
+    """(c, t*) for points outside; c_i = r_i² p_i / (r_i² + t*)."""
+    t = _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
+    return tuple(ri * ri * pi / (ri * ri + t) for ri, pi in zip(r, p)), t
 
 
-@_root.defjvp
-def _root_jvp(n_steps, primals, tangents):
+@_outside.defjvp
+def _outside_jvp(n_steps, primals, tangents):
+    # Implicit function theorem at F(t*, p, r) = 0, written with ρ_i = r_i p_i / (r_i² + t) so
+    # that no intermediate overflows for huge points (nothing is squared beyond ρ):
+    #   dρ_i|_t = (dr_i p_i + r_i dp_i − 2 ρ_i r_i dr_i) / (r_i² + t),
+    #   dt = Σ ρ_i dρ_i|_t / Σ ρ_i² / (r_i² + t),
+    #   dc_i = (r_i² dp_i + 2 r_i p_i dr_i − c_i (dt + 2 r_i dr_i)) / (r_i² + t).
     p, r, t0 = primals
     dp, dr, _ = tangents
-    t = _root(p, r, t0, n_steps)
-    _, df = jax.jvp(lambda p_, r_: _secular(t, list(p_), list(r_)), (p, r), (dp, dr))
-    ft = sum(-2 * (ri * pi / (ri * ri + t)) ** 2 / (ri * ri + t) for ri, pi in zip(r, p))
-    return t, -df / ft
+    c, t = _outside(p, r, t0, n_steps)
+    den = [ri * ri + t for ri in r]
+    rho = [ri * pi / di for ri, pi, di in zip(r, p, den)]
+    drho = [(dri * pi + ri * dpi - 2 * rhoi * ri * dri) / di
+            for ri, pi, di, rhoi, dpi, dri in zip(r, p, den, rho, dp, dr)]
+    dt = sum(a * b for a, b in zip(rho, drho)) / sum(a * a / di for a, di in zip(rho, den))
+    dc = tuple((ri * ri * dpi + 2 * ri * pi * dri - ci * (dt + 2 * ri * dri)) / di
+               for ri, pi, di, ci, dpi, dri in zip(r, p, den, c, dp, dr))
+    return (c, t), (dc, dt)
 
 
 def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None):
@@ -159,13 +168,12 @@ def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None):
     p = [point[..., i] for i in range(n)]
     r = [radii[..., i] for i in range(n)]
     s0 = sum((pi / ri) ** 2 for pi, ri in zip(p, r))
-    outside = s0 > 1
+    outside = ~(s0 <= 1)  # NaN input goes through the solver and comes out NaN
     # Double where: the solver and its tangent only ever see outside points.
     ps = tuple(jnp.where(outside, pi, 2 * ri) for pi, ri in zip(p, r))
     if t0 is not None:
         t0 = jax.lax.stop_gradient(jnp.broadcast_to(_as_float(t0).astype(dtype), shape[:-1]))
-    t = _root(ps, tuple(r), t0, n_steps)
-    c = [ri * ri * pi / (ri * ri + t) for ri, pi in zip(r, ps)]
+    c, t = _outside(ps, tuple(r), t0, n_steps)
     # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
     # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
     sc = sum((ci / ri) ** 2 for ci, ri in zip(c, r))
@@ -203,22 +211,23 @@ def project_ellipsoid(
 
 
 def project_ellipse_warm(
-    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 2
+    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 3
 ) -> tuple[Float[Array, "*batch 2"], Float[Array, "*batch"]]:
     """Incremental ("warm-started") projection for smooth animation.
 
     Starts Newton from the previous frame's multiplier ``t_prev (...)`` (clipped into the
     current bracket; pass ``jnp.inf`` or NaN for "no previous frame") and takes a fixed
     ``n_steps``. Returns ``(c, t)``; feed ``t`` to the next frame, e.g. as the carry of
-    ``jax.lax.scan``. When the point moves little between frames, 1–2 steps reach full
-    precision; the result is always inside or on the boundary. Gradients use the implicit
+    ``jax.lax.scan``. Measured (tests): a point sweeping an ellipse with b/a = 1/16 in 400
+    frames per two turns reaches 2.7e-5 with 2 steps, 8e-9 with 3 and full precision with 4;
+    at 4000 frames 3 steps are exact. The result is always inside or on the boundary. Gradients use the implicit
     formula at the returned t (exact once converged); ``t_prev`` gets no gradient.
     """
     return _project(point, radii, jnp.asarray(t_prev), n_steps)
 
 
 def project_ellipsoid_warm(
-    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 2
+    point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 3
 ) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
     """3D version of :func:`project_ellipse_warm`."""
     return _project(point, radii, jnp.asarray(t_prev), n_steps)

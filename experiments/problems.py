@@ -1,0 +1,109 @@
+"""Independent float64 NumPy references used by the tests and experiments."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def project_bisection(point, radii, iters: int = 2100):
+    """Closest point of the ellipse/ellipsoid by bisection on F(t) = Σ(r p/(r²+t))² − 1.
+
+    Vectorized float64; stops when the bracket cannot shrink further (exact float64 bracket),
+    capped at ``iters`` halvings (enough for brackets spanning the whole float64 range).
+    Inside points are returned unchanged.
+    """
+    p = np.asarray(point, np.float64)
+    r = np.broadcast_to(np.asarray(radii, np.float64), p.shape)
+    pa = np.abs(p)
+    outside = np.sum((p / r) ** 2, -1) > 1
+    rp = r * pa
+    lo = np.zeros(p.shape[:-1])
+    hi = np.sqrt(np.sum(rp**2, -1)) + 1.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        f = np.sum((rp / (r**2 + mid[..., None])) ** 2, -1) - 1
+        if np.all((mid == lo) | (mid == hi)):
+            break
+        pos = f > 0
+        lo = np.where(pos, mid, lo)
+        hi = np.where(pos, hi, mid)
+    t = 0.5 * (lo + hi)
+    c = r**2 * p / (r**2 + t[..., None])
+    return np.where(outside[..., None], c, p)
+
+
+def hard_set(n: int, dim: int, seed: int = 0):
+    """Hard projection problems (NUMERICS.md): radii in [0.2, 1] with the ratio b/a down to
+    1e-3 in random orientation, and points far away (1e3–1e12 radii), within 1e-15–1e-3 of the
+    boundary, near an axis (off-axis part 1e-16–1e-4 of it), exactly on an axis, or at distance
+    up to 2 radii. Returns float64 ``(point, radii)``, each ``(n, dim)``."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.2, 1, (n, dim))
+    ecc = 10 ** rng.uniform(-3, 0, (n,))
+    r[:, -1] = r[:, 0] * ecc
+    perm = rng.permuted(np.tile(np.arange(dim), (n, 1)), axis=1)
+    r = np.take_along_axis(r, perm, 1)
+    kind = rng.integers(0, 5, n)
+    d = rng.normal(size=(n, dim))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    scale = np.where(kind == 0, 10 ** rng.uniform(3, 12, n),
+                     np.where(kind == 1, 1 + 10 ** rng.uniform(-15, -3, n), rng.uniform(1, 3, n)))
+    # scale a boundary point (not the direction) so "near the boundary" means it
+    on = d / np.sqrt(np.sum((d / r) ** 2, 1, keepdims=True))
+    p = on * scale[:, None]
+    ax = rng.integers(0, dim, n)
+    is_ax = np.arange(dim)[None, :] == ax[:, None]
+    m = kind == 2
+    p[m] = np.where(is_ax[m], np.sign(p[m]) * r[m] * rng.uniform(0.5, 3, (m.sum(), 1)),
+                    p[m] * 10 ** rng.uniform(-16, -4, (m.sum(), 1)))
+    m = kind == 3
+    p[m] = np.where(is_ax[m], np.sign(p[m]) * r[m] * rng.uniform(0, 3, (m.sum(), 1)), 0.0)
+    return p, r
+
+
+def well_set(n: int, dim: int, seed: int = 0):
+    """Well-conditioned problems: radii in [0.2, 1], points within distance 1 of the ellipse."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.2, 1, (n, dim))
+    d = rng.normal(size=(n, dim))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    on = d / np.sqrt(np.sum((d / r) ** 2, 1, keepdims=True))
+    return on + d * rng.uniform(-0.1, 1, (n, 1)), r
+
+
+def degenerate_set(dim: int, dtype=np.float64):
+    """Explicit degenerate problems: centre, on each axis inside/outside/at the vertex, ±0.0,
+    circles and near circles, b/a = 1e-3 both ways, far points (1e3–1e12 radii; float32 also
+    1e19), boundary points and one ulp either side, radii from 1e-4 to π."""
+    radii_list = [np.ones(dim), np.full(dim, 1e-4), np.full(dim, np.pi), np.array([1.0, 1e-3, 0.5][:dim]),
+                  np.array([1e-3, 1.0, 0.7][:dim]), np.array([1.0, 1.0 + 1e-7, 1.0][:dim]),
+                  np.array([np.pi, 1e-4, 1.0][:dim]), np.array([0.3, 0.2, 0.1][:dim])]
+    pts, rads = [], []
+    rng = np.random.default_rng(5)
+    far = [1e3, 1e6, 1e9, 1e12] + ([1e19] if np.dtype(dtype) == np.float32 else [])
+    for r in radii_list:
+        cand = [np.zeros(dim), -np.zeros(dim)]
+        for i in range(dim):
+            e = np.eye(dim)[i]
+            for s in (0.0, 0.5, 1.0, 1.5, 3.0, -0.5, -2.0):
+                cand.append(s * r[i] * e)
+            for minor in (1e-300, 1e-16, 1e-8):
+                v = 1.7 * r[i] * e + minor * r * (1 - e)
+                cand.append(v)
+                cand.append(-v)
+        for f in far:
+            for _ in range(4):
+                d = rng.normal(size=dim)
+                cand.append(f * np.max(r) * d / np.linalg.norm(d))
+            cand.append(f * r[0] * np.eye(dim)[0])
+        for _ in range(6):
+            d = rng.normal(size=dim)
+            on = (d / np.sqrt(np.sum((d / r) ** 2))).astype(dtype)
+            cand += [on.astype(np.float64), np.nextafter(on, 2 * on).astype(np.float64),
+                     np.nextafter(on, 0 * on).astype(np.float64)]
+        for c in cand:
+            sgn = rng.choice([-1.0, 1.0], size=dim)  # all quadrants
+            for s in (np.ones(dim), sgn):
+                pts.append(c * s)
+                rads.append(r)
+    return np.array(pts), np.array(rads)
