@@ -3,6 +3,12 @@
 Quaternions are ``(..., 4)`` arrays, scalar first ``(w, x, y, z)``; angles in radians.
 """
 
+from ._limits import Ellipsoid as Ellipsoid
+from ._limits import EllipticCylinder as EllipticCylinder
+from ._limits import EulerBox as EulerBox
+from ._limits import Hinge as Hinge
+from ._limits import JointLimit as JointLimit
+from ._limits import SwingTwist as SwingTwist
 from ._maps import axis_angle_to_quat as axis_angle_to_quat
 from ._maps import euler_to_quat as euler_to_quat
 from ._maps import expmap_to_qvec as expmap_to_qvec

@@ -122,7 +122,10 @@ def quat_canonical(q: ArrayLike) -> Float[Array, "*batch 4"]:
     at w == 0, where the sign flips.
     """
     q = _quat(q)
-    return q * _canonical_sign(q)[..., None]
+    s = _canonical_sign(q)[..., None]
+    # |w| rather than s·w: XLA may recompute w inside a fusion with different rounding than
+    # the copy the sign was taken from; this keeps w >= 0 exactly (seen under jit in float32).
+    return jnp.concatenate([jnp.abs(q[..., :1]), q[..., 1:] * s], axis=-1)
 
 
 def quat_rotate(q: ArrayLike, v: ArrayLike) -> Float[Array, "*batch 3"]:

@@ -1,0 +1,152 @@
+"""Ellipse / ellipsoid projection: accuracy against the bisection reference, step counts, and
+ns per point (forward, forward+VJP) for the fixed-step solver and the optimistix route.
+
+    python -m experiments.bench_projection [--quick]
+
+Prints a table, writes experiments/results/bench_projection.json and bench_projection.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxlimits as jl  # noqa: E402
+from experiments.problems import degenerate_set, hard_set, project_bisection, well_set  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(__file__), "results")
+
+
+def _time(fn, *args, reps=5):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _progress(msg):
+    print(f"  .. {msg}", file=sys.stderr, flush=True)
+
+
+def accuracy(dim, dtype, n, seed=0):
+    """Max error / max(r) vs bisection and the smallest fixed step count reaching the floor."""
+    sets = [hard_set(n, dim, seed), well_set(n // 4, dim, seed + 1), degenerate_set(dim, dtype)]
+    p = np.concatenate([s[0] for s in sets]).astype(dtype).astype(np.float64)
+    r = np.concatenate([s[1] for s in sets]).astype(dtype).astype(np.float64)
+    _progress(f"bisection reference dim={dim} {np.dtype(dtype).name} n={len(p)}")
+    ref = project_bisection(p, r)
+    pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
+    per_steps = {}
+    for ns in range(3, jl.default_steps(dim, dtype) + 2):
+        c = np.asarray(jax.jit(lambda a, b: (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(
+            a, b, n_steps=ns))(pj, rj), np.float64)
+        per_steps[ns] = float((np.abs(c - ref).max(-1) / r.max(-1)).max())
+    c = np.asarray((jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(pj, rj), np.float64)
+    err = np.abs(c - ref).max(-1) / r.max(-1)
+    s = np.sum((c / r) ** 2, -1)
+    _, _, steps = jax.jit(jl.projection_stats)(pj, rj)
+    steps = np.asarray(steps)
+    outside = np.sum((p / r) ** 2, -1) > 1
+    return {
+        "n_points": int(len(p)),
+        "max_err_over_rmax": float(err.max()),
+        "max_F_of_c": float((s - 1).max()),
+        "default_steps": jl.default_steps(dim, dtype),
+        "err_by_fixed_steps": per_steps,
+        "converged_steps_mean": float(steps[outside].mean()),
+        "converged_steps_p999": float(np.quantile(steps[outside], 0.999)),
+        "converged_steps_max": int(steps.max()),
+    }
+
+
+def timing(dim, dtype, n, seed=0):
+    p, r = hard_set(n, dim, seed)
+    pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
+    w = jnp.asarray(np.random.default_rng(1).normal(size=p.shape), dtype)
+    proj = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
+    fwd = jax.jit(proj)
+    vjp = jax.jit(lambda a, b: jax.vjp(proj, a, b)[1](w))
+    out = {"ns_fwd": _time(fwd, pj, rj) / n * 1e9, "ns_fwd_vjp": _time(vjp, pj, rj) / n * 1e9}
+    # optimistix: one example at a time, vmapped (its while loop runs to the slowest lane)
+    m = min(n, 100_000)
+    ox = jax.jit(jax.vmap(jl.project_optimistix))
+    ox_vjp = jax.jit(lambda a, b: jax.vjp(lambda a_, b_: jax.vmap(jl.project_optimistix)(a_, b_)[0], a, b)[1](w[:m]))
+    out["optx_ns_fwd"] = _time(ox, pj[:m], rj[:m], reps=2) / m * 1e9
+    out["optx_ns_fwd_vjp"] = _time(ox_vjp, pj[:m], rj[:m], reps=2) / m * 1e9
+    steps = np.asarray(ox(pj[:m], rj[:m])[1])
+    out["optx_steps_mean"] = float(steps.mean())
+    out["optx_steps_max"] = int(steps.max())
+    out["optx_points"] = m
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="small sizes (for tests)")
+    args = ap.parse_args(argv)
+    n_acc = 2000 if args.quick else 1_000_000
+    n_time = 2000 if args.quick else 1_000_000
+    results = {"device": jax.devices()[0].device_kind, "quick": args.quick, "rows": []}
+    for dim in (2, 3):
+        for dtype in (np.float32, np.float64):
+            row = {"dim": dim, "dtype": np.dtype(dtype).name}
+            row.update(accuracy(dim, dtype, n_acc))
+            _progress(f"timing dim={dim} {row['dtype']}")
+            row.update(timing(dim, dtype, n_time))
+            results["rows"].append(row)
+    hdr = (f"{'dim':>3} {'dtype':>7} {'N':>8} {'max err/r':>10} {'F(c)':>9} {'steps':>5} "
+           f"{'conv mean/max':>13} {'ns fwd':>7} {'ns f+vjp':>8} {'optx fwd':>8} {'optx f+vjp':>10} "
+           f"{'optx it mean/max':>16}")
+    print(hdr)
+    for r in results["rows"]:
+        print(f"{r['dim']:>3} {r['dtype']:>7} {r['n_points']:>8} {r['max_err_over_rmax']:>10.2e} "
+              f"{r['max_F_of_c']:>9.1e} {r['default_steps']:>5} "
+              f"{r['converged_steps_mean']:>6.2f}/{r['converged_steps_max']:<6} {r['ns_fwd']:>7.1f} "
+              f"{r['ns_fwd_vjp']:>8.1f} {r['optx_ns_fwd']:>8.1f} {r['optx_ns_fwd_vjp']:>10.1f} "
+              f"{r['optx_steps_mean']:>9.2f}/{r['optx_steps_max']:<6}")
+    print("error by fixed step count (max err / max r):")
+    for r in results["rows"]:
+        print(f"  dim {r['dim']} {r['dtype']}: " + ", ".join(
+            f"{k}: {v:.1e}" for k, v in r["err_by_fixed_steps"].items()))
+    os.makedirs(RESULTS, exist_ok=True)
+    name = "bench_projection_quick" if args.quick else "bench_projection"
+    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
+        json.dump(results, f, indent=1)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in results["rows"]:
+            ks = list(r["err_by_fixed_steps"])
+            ax.semilogy([int(k) for k in ks], [max(v, 1e-17) for v in r["err_by_fixed_steps"].values()],
+                        "o-", label=f"{r['dim']}D {r['dtype']}")
+        ax.set_xlabel("fixed Newton steps (after the first from hi)")
+        ax.set_ylabel("max closest-point error / max r")
+        ax.set_title("Projection accuracy vs step count (hard set)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, name + ".png"), dpi=100)
+    except ImportError:
+        print("matplotlib not installed: no figure (pip install -e '.[experiments]')")
+    return results
+
+
+if __name__ == "__main__":
+    main()

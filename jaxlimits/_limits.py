@@ -1,0 +1,508 @@
+"""Joint-limit types: Hinge, EulerBox, SwingTwist, EllipticCylinder, Ellipsoid.
+
+Every limit is an immutable ``equinox.Module``: its numbers are arrays (differentiable, so limits
+can be learned; a leading batch axis gives one limit per joint), its configuration (axis, space,
+order, sequence) is static. The uniform interface:
+
+- ``clamp(q) -> q'``: ``(..., 4)`` in and out, canonical (w >= 0). Non-unit input is normalized
+  first; a zero or non-finite quaternion gives NaN (no error, no hang). The result is the
+  admissible rotation closest to q *in the limit's parameter space*; admissible rotations come
+  back unchanged (up to sign).
+- ``violation(q) -> (...)``: rotation angle (radians) between q and ``clamp(q)``; 0 inside.
+- ``contains(q, atol=None) -> bool (...)``: ``violation(q) <= atol`` (default ``16·sqrt(eps)``).
+
+Each pipeline reads: quaternion -> canonical -> (swing, twist) or qvec -> projection -> recompose.
+
+Jitting: ``jax.jit(limit.clamp)`` works (the limit is hashed by identity, its numbers become
+compile-time constants, so a new limit object recompiles). To reuse one compiled function
+across limits or to differentiate w.r.t. the limit, pass it as an argument:
+``jax.jit(lambda lim, q: lim.clamp(q))(limit, q)`` or ``eqx.filter_jit``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from ._maps import (
+    euler_to_quat,
+    expmap_to_quat,
+    mrp_to_quat,
+    quat_to_euler,
+    qvec_to_quat,
+    _parse_seq,
+)
+from ._projection import project_ellipse, project_ellipsoid
+from ._quaternion import (
+    _eps,
+    _quat,
+    _safe_atan2,
+    quat_angle,
+    quat_canonical,
+    quat_conj,
+    quat_mul,
+    quat_normalize,
+)
+from ._swing_twist import _NAMED, _decompose, _twist_parts, _twist_quat, clamp_angle
+
+__all__ = ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "JointLimit"]
+
+PI = math.pi
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _concrete(x) -> np.ndarray | None:
+    """The value as NumPy if it is concrete (not a tracer), else None (checks are skipped)."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def _check_range(name: str, value, lo: float, hi: float, *, open_lo: bool = False) -> None:
+    v = _concrete(value)
+    if v is None:
+        return
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    bad = (v <= lo if open_lo else v < lo) | (v > hi)
+    if np.any(bad):
+        lb = "(" if open_lo else "["
+        raise ValueError(f"{name} must lie in {lb}{lo:.6g}, {hi:.6g}] radians, got {value!r}")
+
+
+def _check_order(name_lo: str, lo, name_hi: str, hi) -> None:
+    a, b = _concrete(lo), _concrete(hi)
+    if a is not None and b is not None and np.any(a > b):
+        raise ValueError(f"{name_lo} must be <= {name_hi}, got {lo!r} > {hi!r}")
+
+
+def _as_array(x, name: str, trailing: tuple[int, ...] = ()) -> Array:
+    try:
+        a = jnp.asarray(x)
+    except TypeError as e:
+        raise ValueError(f"{name} must be numbers, got {x!r}") from e
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        a = a.astype(jnp.result_type(float))
+    if trailing and a.shape[a.ndim - len(trailing):] != trailing:
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, trailing))}), got {a.shape}")
+    return a
+
+
+def _interval(x, name: str) -> tuple[Array, Array]:
+    """A (lo, hi) pair given as a 2-sequence or an array (..., 2)."""
+    if isinstance(x, (tuple, list)):
+        if len(x) != 2:
+            raise ValueError(f"{name} must be a pair (lower, upper), got {x!r}")
+        return _as_array(x[0], f"{name}[0]"), _as_array(x[1], f"{name}[1]")
+    a = _as_array(x, name, (2,))
+    return a[..., 0], a[..., 1]
+
+
+def _swing_radii(x, name: str) -> Array:
+    """Swing limits as an array (..., 2, 2): [axis][negative side, positive side].
+
+    Accepts (a1, a2) with scalars (symmetric) or pairs (negative, positive), or arrays of shape
+    (..., 2) (symmetric) / (..., 2, 2).
+    """
+    if isinstance(x, (tuple, list)):
+        if len(x) != 2:
+            raise ValueError(f"{name} must have two entries (about each swing axis), got {x!r}")
+        parts = []
+        for i, a in enumerate(x):
+            if isinstance(a, (tuple, list)):
+                if len(a) != 2:
+                    raise ValueError(f"{name}[{i}] must be a scalar or a pair (negative, positive), got {a!r}")
+                parts.append(jnp.stack(jnp.broadcast_arrays(*[_as_array(v, name) for v in a]), -1))
+            else:
+                s = _as_array(a, name)
+                parts.append(jnp.stack([s, s], -1))
+        return jnp.stack(jnp.broadcast_arrays(*parts), -2)
+    a = _as_array(x, name)
+    if a.ndim >= 2 and a.shape[-2:] == (2, 2):
+        return a
+    if a.ndim >= 1 and a.shape[-1] == 2:
+        return jnp.stack([a, a], -1)
+    raise ValueError(f"{name} must have shape (..., 2) or (..., 2, 2), got {a.shape}")
+
+
+def _axis_index(twist_axis) -> int:
+    if isinstance(twist_axis, str) and twist_axis.lower() in _NAMED:
+        return _NAMED[twist_axis.lower()]
+    raise ValueError(f"twist_axis must be 'x', 'y' or 'z' (use frame= for other axes), got {twist_axis!r}")
+
+
+# ----------------------------------------------------------------------------- shared pieces
+
+
+def _prepare(q: ArrayLike) -> Array:
+    return quat_canonical(quat_normalize(_quat(q)))
+
+
+def _nan_where_invalid(qn: Array, out: Array) -> Array:
+    """NaN where the normalized input is NaN (zero or non-finite quaternion)."""
+    return jnp.where(jnp.isnan(qn[..., :1]), jnp.nan, out)
+
+
+def _twist_angle(tw: Array, tp: Array) -> Array:
+    """Twist angle in [-π, π] of the normalized twist (tw >= 0 for canonical q)."""
+    return 2 * _safe_atan2(tp, tw)
+
+
+def _project_quadrants(point: Array, radii22: Array) -> Array:
+    """Closest point of the convex set made of four quarter-ellipses (radii per half-axis).
+
+    For a point in one quadrant the closest point is that quadrant's ellipse's, since the
+    neighbouring quarters lie on the inner side of its tangent there (the pieces meet with
+    matching tangents on the axes). ``radii22 (..., 2, 2)``: [axis][negative, positive].
+    """
+    r = jnp.where(point >= 0, radii22[..., 1], radii22[..., 0])
+    return project_ellipse(point, r)
+
+
+def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
+    """Swing quaternion (its twist-axis component is 0) -> 2D point in the swing space."""
+    w = s[..., 0]
+    v = jnp.stack([s[..., 1 + jk[0]], s[..., 1 + jk[1]]], -1)
+    if space == "qvec":
+        return v
+    if space == "mrp":
+        return v / (1 + w)[..., None]
+    # expmap: 2·atan2(|v|, w)/|v| · v, through the shared map (series near 0)
+    from ._maps import _expmap_scale
+
+    q = jnp.concatenate([w[..., None], v, jnp.zeros_like(w)[..., None]], -1)
+    return _expmap_scale(q)[..., None] * v
+
+
+def _space_to_swing(u: Array, axis: int, jk: tuple[int, int], space: str) -> Array:
+    zero = jnp.zeros_like(u[..., 0])
+    vec = [None, None, None]
+    vec[axis] = zero
+    vec[jk[0]], vec[jk[1]] = u[..., 0], u[..., 1]
+    v3 = jnp.stack(vec, -1)
+    if space == "qvec":
+        return qvec_to_quat(v3)
+    if space == "mrp":
+        return mrp_to_quat(v3)
+    return expmap_to_quat(v3)
+
+
+_SPACE_RADIUS = {
+    "qvec": lambda a: jnp.sin(a / 2),
+    "expmap": lambda a: a,
+    "mrp": lambda a: jnp.tan(a / 4),
+}
+
+
+class JointLimit(eqx.Module):
+    """Base class: ``clamp``, ``violation`` and ``contains`` from one ``_clamp`` per type."""
+
+    # Identity hash, so that ``jax.jit(limit.clamp)`` works (see the module docstring).
+    __hash__ = object.__hash__
+
+    _degree_fields: ClassVar[tuple[str, ...]] = ()
+
+    def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
+        raise NotImplementedError
+
+    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
+        """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical."""
+        qn = _prepare(q)
+        return _nan_where_invalid(qn, quat_canonical(self._clamp(qn)))
+
+    def violation(self, q: ArrayLike) -> Float[Array, "*batch"]:
+        """Rotation angle (radians) between q and ``clamp(q)``; 0 inside; finite gradients."""
+        qn = _prepare(q)
+        v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
+        return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
+
+    def contains(self, q: ArrayLike, atol: float | None = None) -> Bool[Array, "*batch"]:
+        """``violation(q) <= atol`` (radians, may broadcast).
+
+        Default ``16·sqrt(eps)`` (float32: 5.5e-3 rad, float64: 2.4e-7 rad): limits that rebuild
+        w = sqrt(1 - |v|²) from a quaternion vector resolve rotations near angle π only to about
+        sqrt(eps), so ``contains(clamp(q))`` holds everywhere with this default.
+        """
+        v = self.violation(q)
+        return v <= (16 * math.sqrt(_eps(v.dtype)) if atol is None else atol)
+
+
+# ----------------------------------------------------------------------------- Hinge
+
+
+class Hinge(JointLimit):
+    """1-DoF joint: keeps only the rotation about ``axis`` and clamps its angle.
+
+    Args:
+        lower, upper: angle limits (radians), ``-π <= lower <= upper <= π``; arrays broadcast
+            (one hinge per joint).
+        axis: ``"x"``, ``"y"`` or ``"z"`` (static).
+
+    ``clamp(q)``: twist of q about the axis (swing-twist decomposition), its angle in [-π, π]
+    clamped with :func:`clamp_angle` (nearest limit by angle). At the 180° swing singularity the
+    twist is undefined and taken as the identity.
+    """
+
+    lower: Array
+    upper: Array
+    axis: str = eqx.field(static=True, default="x")
+
+    def __init__(self, lower, upper, axis: str = "x"):
+        _axis_index(axis)
+        self.lower, self.upper = _as_array(lower, "lower"), _as_array(upper, "upper")
+        _check_range("lower", self.lower, -PI, PI)
+        _check_range("upper", self.upper, -PI, PI)
+        _check_order("lower", self.lower, "upper", self.upper)
+        self.axis = axis.lower()
+
+    @classmethod
+    def from_degrees(cls, lower, upper, axis: str = "x") -> Hinge:
+        return cls(np.deg2rad(lower), np.deg2rad(upper), axis)
+
+    def _clamp(self, q):
+        i = _axis_index(self.axis)
+        tw, tp, _, _ = _twist_parts(q, i)
+        theta = clamp_angle(_twist_angle(tw, tp), self.lower.astype(q.dtype), self.upper.astype(q.dtype))
+        return _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), i)
+
+
+# ----------------------------------------------------------------------------- Euler box
+
+
+class EulerBox(JointLimit):
+    """Independent limits on the three Euler angles of ``seq`` (SciPy conventions).
+
+    Args:
+        lower, upper: ``(..., 3)`` radians, in the order of ``seq``. The first and third angles
+            in [-π, π] (clamped on the circle, nearest end by angle); the middle within its
+            range, [-π/2, π/2] for Tait-Bryan sequences (``"XYZ"``), [0, π] for proper ones
+            (``"ZXZ"``), where the Euler triple of a rotation is unique.
+        seq: Euler sequence, static.
+
+    ``clamp`` clamps each angle of q's Euler triple independently (the closest point of the box
+    in Euler-angle space). Why this is unsuitable for shoulders and hips: near gimbal lock
+    (middle angle at ±π/2, Tait-Bryan) the first and third angles rotate about nearly the same
+    axis, so the box's limits there are neither independent nor meaningful; tiny changes of the
+    rotation swing those two angles by up to π and the clamp jumps; and the box's corners are
+    not a physical range of motion. Use :class:`SwingTwist` for ball joints.
+    """
+
+    lower: Array
+    upper: Array
+    seq: str = eqx.field(static=True, default="XYZ")
+
+    def __init__(self, lower, upper, seq: str = "XYZ"):
+        _parse_seq(seq)
+        self.lower = _as_array(lower, "lower", (3,))
+        self.upper = _as_array(upper, "upper", (3,))
+        proper = seq[0].lower() == seq[2].lower()
+        mid = (0.0, PI) if proper else (-PI / 2, PI / 2)
+        for i in (0, 2):
+            _check_range(f"lower[{i}]", self.lower[..., i], -PI, PI)
+            _check_range(f"upper[{i}]", self.upper[..., i], -PI, PI)
+        _check_range("lower[1]", self.lower[..., 1], *mid)
+        _check_range("upper[1]", self.upper[..., 1], *mid)
+        _check_order("lower", self.lower, "upper", self.upper)
+        self.seq = seq
+
+    @classmethod
+    def from_degrees(cls, lower, upper, seq: str = "XYZ") -> EulerBox:
+        return cls(np.deg2rad(lower), np.deg2rad(upper), seq)
+
+    def _clamp(self, q):
+        e = quat_to_euler(q, self.seq)
+        lo, hi = self.lower.astype(q.dtype), self.upper.astype(q.dtype)
+        first = clamp_angle(e[..., 0], lo[..., 0], hi[..., 0])
+        mid = jnp.clip(e[..., 1], lo[..., 1], hi[..., 1])
+        third = clamp_angle(e[..., 2], lo[..., 2], hi[..., 2])
+        return euler_to_quat(jnp.stack([first, mid, third], -1), self.seq)
+
+
+# ----------------------------------------------------------------------------- swing-twist
+
+
+class SwingTwist(JointLimit):
+    """Swing-twist limit: twist interval about ``twist_axis``, swing inside an elliptical disk.
+
+    Args:
+        twist: ``(lo, hi)``, radians, ``-π <= lo <= hi <= π``: the twist angle (in [-π, π], of
+            the canonical quaternion) is clamped with :func:`clamp_angle`, to the limit nearest
+            by angle (MoTo and Jolt clamp sin(θ/2), which sends some rotations to the far one).
+        swing: ``(a1, a2)``, radians in (0, π]: the largest swing angle about the two axes
+            perpendicular to the twist axis (for x: about y, then z; for y: z then x; for z:
+            x then y). Each may be a pair ``(negative side, positive side)`` for an asymmetric
+            limit: the boundary is then four quarter-ellipses that meet with matching tangents
+            on the axes (still convex).
+        twist_axis: ``"x"``, ``"y"`` or ``"z"`` (static).
+        space: where the swing is clamped (static): ``"qvec"`` (the swing quaternion's vector
+            part, radii sin(a/2); the talk's default), ``"expmap"`` (radii a) or ``"mrp"``
+            (radii tan(a/4)).
+        order: ``"swing_twist"`` (q = swing ⊗ twist) or ``"twist_swing"`` (q = twist ⊗ swing).
+        frame: optional constant unit quaternion F that places the limit in the joint frame
+            (offset cones): the limit applies to ``F* ⊗ q`` and the result is mapped back by
+            ``F ⊗ ·``, so the limit's centre is F and its axes are F's.
+    """
+
+    twist: Array  # (..., 2)
+    swing: Array  # (..., 2, 2): [swing axis][negative side, positive side], radians
+    frame: Array | None
+    twist_axis: str = eqx.field(static=True, default="x")
+    space: str = eqx.field(static=True, default="qvec")
+    order: str = eqx.field(static=True, default="swing_twist")
+
+    def __init__(self, twist, swing, *, twist_axis="x", space="qvec", order="swing_twist", frame=None):
+        _axis_index(twist_axis)
+        if space not in _SPACE_RADIUS:
+            raise ValueError(f"space must be 'qvec', 'expmap' or 'mrp', got {space!r}")
+        if order not in ("swing_twist", "twist_swing"):
+            raise ValueError(f"order must be 'swing_twist' or 'twist_swing', got {order!r}")
+        lo, hi = _interval(twist, "twist")
+        _check_range("twist", lo, -PI, PI)
+        _check_range("twist", hi, -PI, PI)
+        _check_order("twist[0]", lo, "twist[1]", hi)
+        self.twist = jnp.stack(jnp.broadcast_arrays(lo, hi), -1)
+        self.swing = _swing_radii(swing, "swing")
+        _check_range("swing", self.swing, 0.0, PI, open_lo=True)
+        if frame is not None:
+            frame = _as_array(frame, "frame", (4,))
+            f = _concrete(frame)
+            if f is not None and (not np.all(np.isfinite(f)) or np.any(np.abs(np.linalg.norm(f, axis=-1) - 1) > 1e-6)):
+                raise ValueError(f"frame must be a unit quaternion (w, x, y, z), got {frame!r}")
+        self.frame = frame
+        self.twist_axis, self.space, self.order = twist_axis.lower(), space, order
+
+    @classmethod
+    def from_degrees(cls, twist, swing, **kwargs) -> SwingTwist:
+        deg = lambda x: jax.tree_util.tree_map(np.deg2rad, x)  # noqa: E731
+        return cls(deg(twist), deg(swing), **kwargs)
+
+    def _clamp(self, q):
+        dtype = q.dtype
+        if self.frame is not None:
+            f = self.frame.astype(dtype)
+            q = quat_mul(quat_conj(f), q)
+        axis = _axis_index(self.twist_axis)
+        jk = ((axis + 1) % 3, (axis + 2) % 3)
+        swing_first = self.order == "swing_twist"
+        s, _ = _decompose(q, axis, swing_first)
+        tw, tp, _, _ = _twist_parts(q, axis)
+        tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
+        theta = _twist_angle(tw * tw_sign, tp * tw_sign)
+        tl = self.twist.astype(dtype)
+        theta = clamp_angle(theta, tl[..., 0], tl[..., 1])
+        twist = _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), axis)
+        radius = _SPACE_RADIUS[self.space](self.swing.astype(dtype))
+        u = _project_quadrants(_swing_to_space(s, jk, self.space), radius)
+        sc = _space_to_swing(u, axis, jk, self.space)
+        out = quat_mul(sc, twist) if swing_first else quat_mul(twist, sc)
+        if self.frame is not None:
+            out = quat_mul(f, out)
+        return out
+
+
+# ----------------------------------------------------------------------------- volume limits
+
+
+class EllipticCylinder(JointLimit):
+    """The talk's cheap variant: no decomposition; the quaternion vector v (w >= 0) has its
+    twist-axis component clamped to [sin(lo/2), sin(hi/2)] and its other two components to the
+    ellipse with radii sin(a/2) (pairs (negative, positive) allowed, as in :class:`SwingTwist`).
+
+    Args:
+        twist: ``(lo, hi)`` radians in [-π, π]; swing: ``(a1, a2)`` radians in (0, π];
+        twist_axis: ``"x"``, ``"y"`` or ``"z"`` (static).
+
+    If the two clamps together leave the unit ball (|v| > 1, only when both limits exceed
+    90°), the swing part is shrunk onto it, keeping the twist component; w = sqrt(1 - |v|²). At w = 0 (angle π) v and -v are the same rotation and the
+    closer of their two clamps is returned (for w <= 4·sqrt(eps)).
+    """
+
+    twist: Array
+    swing: Array
+    twist_axis: str = eqx.field(static=True, default="x")
+
+    def __init__(self, twist, swing, *, twist_axis="x"):
+        _axis_index(twist_axis)
+        lo, hi = _interval(twist, "twist")
+        _check_range("twist", lo, -PI, PI)
+        _check_range("twist", hi, -PI, PI)
+        _check_order("twist[0]", lo, "twist[1]", hi)
+        self.twist = jnp.stack(jnp.broadcast_arrays(lo, hi), -1)
+        self.swing = _swing_radii(swing, "swing")
+        _check_range("swing", self.swing, 0.0, PI, open_lo=True)
+        self.twist_axis = twist_axis.lower()
+
+    @classmethod
+    def from_degrees(cls, twist, swing, **kwargs) -> EllipticCylinder:
+        deg = lambda x: jax.tree_util.tree_map(np.deg2rad, x)  # noqa: E731
+        return cls(deg(twist), deg(swing), **kwargs)
+
+    def _clamp(self, q):
+        # At w = 0, v and -v are the same rotation but the cylinder (asymmetric twist interval)
+        # may hold only one of them: take the closer of the two clamps there (w within
+        # 4·sqrt(eps) of 0, the noise level of w = sqrt(1 - |v|²)).
+        o1 = self._clamp_vec(q[..., 1:])
+        o2 = self._clamp_vec(-q[..., 1:])
+        d1 = jnp.abs(jnp.sum(q * o1, -1))
+        d2 = jnp.abs(jnp.sum(q * o2, -1))
+        use2 = (q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))) & (d2 > d1)
+        return jnp.where(use2[..., None], o2, o1)
+
+    def _clamp_vec(self, v):
+        dtype = v.dtype
+        axis = _axis_index(self.twist_axis)
+        jk = ((axis + 1) % 3, (axis + 2) % 3)
+        tl = jnp.sin(self.twist.astype(dtype) / 2)
+        vt = jnp.clip(v[..., axis], tl[..., 0], tl[..., 1])
+        u = _project_quadrants(jnp.stack([v[..., jk[0]], v[..., jk[1]]], -1),
+                               jnp.sin(self.swing.astype(dtype) / 2))
+        # Keep the twist component; if the two clamps leave the unit ball, shrink the swing
+        # part onto it (radially in the swing plane), which stays inside both clamps.
+        room = 1 - vt * vt
+        u2 = jnp.sum(u * u, -1)
+        big = u2 > room
+        u = jnp.where(big[..., None], u * jnp.sqrt(room / jnp.where(big, u2, 1))[..., None], u)
+        comp = [None, None, None]
+        comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
+        return qvec_to_quat(jnp.stack(comp, -1))
+
+
+def _vec_to_quat_onto_ball(v: Array) -> Array:
+    n2 = jnp.sum(v * v, -1, keepdims=True)
+    big = n2 > 1
+    v = jnp.where(big, v * jax.lax.rsqrt(jnp.where(big, n2, 1)), v)
+    return qvec_to_quat(v)
+
+
+class Ellipsoid(JointLimit):
+    """The quaternion vector v (w >= 0) clamped to the solid ellipsoid with radii sin(a_i/2).
+
+    Args:
+        angles: ``(ax, ay, az)`` (``(..., 3)``), radians in (0, π]: the largest rotation about
+            each coordinate axis.
+    """
+
+    angles: Array
+
+    def __init__(self, angles):
+        self.angles = _as_array(angles, "angles", (3,))
+        _check_range("angles", self.angles, 0.0, PI, open_lo=True)
+
+    @classmethod
+    def from_degrees(cls, angles) -> Ellipsoid:
+        return cls(np.deg2rad(angles))
+
+    def _clamp(self, q):
+        c = project_ellipsoid(q[..., 1:], jnp.sin(self.angles.astype(q.dtype) / 2))
+        return _vec_to_quat_onto_ball(c)

@@ -1,0 +1,294 @@
+"""Joint-limit types: properties (hypothesis), single-axis checks by hand, gradients, errors."""
+
+import equinox as eqx
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import fd_jacobian, quat_close_up_to_sign, random_quats, singular_quats
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxlimits as jl
+
+PI = np.pi
+
+
+def make_limit(kind: str, rng: np.random.Generator):
+    """A random limit of the given kind (ranges inside the validated ones)."""
+    lo = rng.uniform(-PI, PI * 0.5)
+    hi = rng.uniform(lo, PI)
+    a1, a2 = rng.uniform(0.05, PI, 2)
+    if kind == "hinge":
+        return jl.Hinge(lo, hi, axis=rng.choice(["x", "y", "z"]))
+    if kind == "euler":
+        seq = rng.choice(["XYZ", "zyx", "ZXZ", "yxy"])
+        proper = seq[0].lower() == seq[2].lower()
+        mlo, mhi = (0.0, PI) if proper else (-PI / 2, PI / 2)
+        m = np.sort(rng.uniform(mlo, mhi, 2))
+        o = np.sort(rng.uniform(-PI, PI, (2, 2)), axis=1)
+        return jl.EulerBox([o[0, 0], m[0], o[1, 0]], [o[0, 1], m[1], o[1, 1]], seq=str(seq))
+    if kind.startswith("swing"):
+        _, space, order = kind.split("-")
+        swing = (a1, (a2, rng.uniform(0.05, PI))) if rng.uniform() < 0.5 else (a1, a2)
+        frame = None
+        if rng.uniform() < 0.3:
+            frame = random_quats(1, seed=int(rng.integers(1 << 30)))[0]
+        return jl.SwingTwist((lo, hi), swing, twist_axis=str(rng.choice(["x", "y", "z"])), space=space,
+                             order=order, frame=frame)
+    if kind == "cylinder":
+        return jl.EllipticCylinder((lo, hi), (a1, a2), twist_axis=str(rng.choice(["x", "y", "z"])))
+    if kind == "ellipsoid":
+        return jl.Ellipsoid(rng.uniform(0.05, PI, 3))
+    raise ValueError(kind)
+
+
+_CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
+_VIOL = jax.jit(lambda lim, x: lim.violation(x))
+
+KINDS = ["hinge", "euler", "cylinder", "ellipsoid"] + [
+    f"swing-{s}-{o}" for s in ("qvec", "expmap", "mrp") for o in ("swing_twist", "twist_swing")]
+
+
+def _rotations(limit, n, seed, dtype):
+    """Uniform on SO(3), near identity, near the limit (clamped and perturbed), singular sets."""
+    rng = np.random.default_rng(seed)
+    u = random_quats(n, seed)
+    near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
+    c = np.asarray(limit.clamp(jnp.asarray(u[: n // 2])))
+    near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
+    q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return jnp.asarray(q, dtype)
+
+
+def _tol(dtype):
+    return 2e-5 if dtype == np.float32 else 1e-11
+
+
+def _qvec_tol(kind, q, dtype):
+    """Per-rotation tolerance: limits that rebuild w = sqrt(1 - |v|²) from a clamped quaternion
+    vector (cylinder, ellipsoid, swing in qvec space) recover w only to ~eps/w, at most
+    sqrt(eps), next to angle π (see qvec_to_quat); elsewhere the plain tolerance."""
+    base = _tol(dtype)
+    eps = np.finfo(dtype).eps
+    w = np.abs(np.asarray(q, np.float64)[..., 0])
+    if kind in ("hinge", "euler") or "mrp" in kind or "expmap" in kind:
+        return np.full_like(w, base)
+    return base + 4 * np.minimum(np.sqrt(8 * eps), 8 * eps / np.maximum(w, 1e-300))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 2**30))
+def test_limit_properties(kind, seed):
+    rng = np.random.default_rng(seed)
+    limit = make_limit(kind, rng)
+    for dtype in (np.float32, np.float64):
+        q = _rotations(limit, 600, seed % 1000, dtype)
+        clamp, viol = _CLAMP, _VIOL
+        c = clamp(limit, q)
+        tol = _qvec_tol(kind, c, dtype)
+        assert np.all(np.isfinite(np.asarray(c)))
+        assert np.all(np.asarray(c[:, 0]) >= 0)
+        # contains(clamp(q)), violation(clamp(q)) == 0 (to rounding)
+        assert np.all(np.asarray(viol(limit, c)) <= tol)
+        assert bool(limit.contains(c).all())  # default atol
+        assert bool(limit.contains(c, atol=tol).all())
+        # idempotent; inside unchanged (up to sign)
+        assert np.all(quat_close_up_to_sign(clamp(limit, c), c) <= tol)
+        # q and -q give the same result
+        assert np.all(quat_close_up_to_sign(clamp(limit, -q), c) <= tol)
+        v = np.asarray(viol(limit, q))
+        inside = v <= _tol(dtype)
+        assert np.all(quat_close_up_to_sign(c[inside], q[inside]) <= tol[inside])
+        # violation > 0 wherever the clamp moved q
+        moved = quat_close_up_to_sign(c, q) > 10 * tol
+        assert np.all(v[moved] > 0)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_wide_limits_change_nothing(kind, dtype):
+    wide = {
+        "hinge": None,
+        "euler": jl.EulerBox([-PI, -PI / 2, -PI], [PI, PI / 2, PI], "XYZ"),
+        "cylinder": jl.EllipticCylinder((-PI, PI), (PI, PI)),
+        "ellipsoid": jl.Ellipsoid((PI, PI, PI)),
+    }
+    if kind == "hinge":
+        # a hinge removes the swing by design; the widest hinge keeps every pure twist
+        lim = jl.Hinge(-PI, PI, "y")
+        ang = np.linspace(-PI, PI, 101)
+        q = np.stack([np.cos(ang / 2), 0 * ang, np.sin(ang / 2), 0 * ang], -1)
+    else:
+        if kind.startswith("swing"):
+            _, space, order = kind.split("-")
+            lim = jl.SwingTwist((-PI, PI), (PI, PI), space=space, order=order)
+        else:
+            lim = wide[kind]
+        q = np.concatenate([random_quats(5000, seed=3), singular_quats()])
+    tol = _tol(dtype)
+    c = lim.clamp(jnp.asarray(q, dtype))
+    err = quat_close_up_to_sign(c, q)
+    if kind in ("euler",):
+        err = err[np.abs(np.asarray(jl.quat_to_euler(jnp.asarray(q), "XYZ"))[:, 1]) < PI / 2 - 1e-3]
+    # qvec -> quat recovers w only to sqrt(eps) next to angle π (see qvec_to_quat)
+    w = np.abs(np.asarray(q)[:, 0])
+    bound = tol + np.minimum(np.sqrt(8 * np.finfo(dtype).eps), 8 * np.finfo(dtype).eps / np.maximum(w, 1e-300))
+    if kind != "euler":
+        assert np.all(err <= bound[: len(err)])
+    else:
+        assert err.max() <= 1e3 * tol  # Euler round trip near (not at) the lock: eps / distance
+
+
+def _about(axis, ang):
+    e = np.eye(3)[axis]
+    return np.concatenate([[np.cos(ang / 2)], np.sin(ang / 2) * e])
+
+
+@pytest.mark.parametrize("space", ["qvec", "expmap", "mrp"])
+def test_single_axis_by_hand(space, dtype):
+    # twist axis x; swing limits 40° about y and 70° about z; rotations about y and z
+    a_y, a_z = np.deg2rad(40.0), np.deg2rad(70.0)
+    limits = {
+        "swing": jl.SwingTwist.from_degrees((-30, 30), (40, 70), space=space),
+        "cyl": jl.EllipticCylinder.from_degrees((-30, 30), (40, 70)),
+        "ellipsoid": jl.Ellipsoid.from_degrees((60, 40, 70)),
+        "euler": jl.EulerBox.from_degrees([-60, -40, -70], [60, 40, 70], "XYZ"),
+    }
+    tol = 1e-5 if dtype == np.float32 else 1e-12
+    for name, lim in limits.items():
+        for axis, a in ((1, a_y), (2, a_z)):
+            for frac in (0.3, 0.999, 1.0, 1.001, 1.5, 2.2):
+                for sgn in (1, -1):
+                    ang = sgn * min(frac * a, PI)
+                    q = jnp.asarray(_about(axis, ang), dtype)
+                    c = np.asarray(lim.clamp(q), np.float64)
+                    expect = _about(axis, sgn * min(abs(ang), a))
+                    assert quat_close_up_to_sign(c, expect) <= tol, (name, axis, frac, c, expect)
+    # twist about x for the swing-twist types and the hinge
+    for lim in (limits["swing"], jl.Hinge.from_degrees(-30, 30)):
+        for deg in (10.0, 30.0, 45.0, -100.0, 179.0):
+            c = np.asarray(lim.clamp(jnp.asarray(_about(0, np.deg2rad(deg)), dtype)), np.float64)
+            expect = _about(0, np.deg2rad(np.clip(deg, -30, 30) if abs(deg) < 150 else 30.0))
+            assert quat_close_up_to_sign(c, expect) <= tol
+
+
+def test_twist_nearest_by_angle_not_sine():
+    # twist range [-10°, 170°]; a twist of -160° is 30° from 170° but 150° from -10°
+    lim = jl.SwingTwist.from_degrees((-10, 170), (30, 30))
+    c = np.asarray(lim.clamp(jnp.asarray(_about(0, np.deg2rad(-160.0)))))
+    assert quat_close_up_to_sign(c, _about(0, np.deg2rad(170.0))) <= 1e-12
+
+
+def test_asymmetric_swing_quadrants():
+    lim = jl.SwingTwist.from_degrees((-5, 5), ((20, 80), 50))  # about y: -20°..80°
+    for deg, exp in ((60, 60), (100, 80), (-10, -10), (-40, -20)):
+        c = np.asarray(lim.clamp(jnp.asarray(_about(1, np.deg2rad(deg)))))
+        assert quat_close_up_to_sign(c, _about(1, np.deg2rad(exp))) <= 1e-12
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_gradients_finite_on_many_rotations(kind, dtype):
+    limit = make_limit(kind, np.random.default_rng(KINDS.index(kind)))
+    q = np.concatenate([random_quats(200_000, seed=1), singular_quats()])
+    q = jnp.asarray(q, dtype)
+    w = jnp.asarray(np.random.default_rng(2).normal(size=q.shape), dtype)
+
+    def loss(lim, x):
+        return jnp.sum(lim.violation(x)) + jnp.sum(lim.clamp(x) * w)
+
+    g_lim, g_q = jax.jit(jax.grad(loss, argnums=(0, 1)))(limit, q)
+    assert np.all(np.isfinite(np.asarray(g_q)))
+    for leaf in jax.tree_util.tree_leaves(g_lim):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    # violation at exactly zero (inside) has a finite (zero) gradient
+    c = limit.clamp(q[:1000])
+    gv = jax.grad(lambda x: jnp.sum(limit.violation(x)))(c)
+    assert np.all(np.isfinite(np.asarray(gv)))
+
+
+@pytest.mark.parametrize("kind", ["swing-qvec-swing_twist", "swing-expmap-twist_swing", "swing-mrp-swing_twist",
+                                  "cylinder", "ellipsoid", "hinge", "euler"])
+def test_gradients_wrt_limit_parameters_match_fd(kind):
+    rng = np.random.default_rng(7)
+    limit = make_limit(kind, rng)
+    q = jnp.asarray(random_quats(64, seed=8))
+    c = limit.clamp(q)
+    # away from the boundary: rotations that are clearly outside (violation > 1e-3)
+    q = q[np.asarray(limit.violation(q)) > 1e-3][:16]
+    params, static = eqx.partition(limit, eqx.is_array)
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+
+    def f(x):
+        lim = eqx.combine(unravel(jnp.asarray(x)), static)
+        return jnp.concatenate([lim.clamp(q).ravel(), lim.violation(q)])
+
+    jr = np.asarray(jax.jacrev(f)(flat))
+    fd = fd_jacobian(lambda x: f(x), np.asarray(flat))
+    np.testing.assert_allclose(jr, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    del c
+
+
+def test_bad_input_errors():
+    with pytest.raises(ValueError, match="lower must be <= upper"):
+        jl.Hinge(1.0, -1.0)
+    with pytest.raises(ValueError, match=r"upper must lie in \[-3.14159, 3.14159\]"):
+        jl.Hinge(0.0, 4.0)
+    with pytest.raises(ValueError, match="swing must lie in"):
+        jl.SwingTwist((-1, 1), (0.0, 1.0))
+    with pytest.raises(ValueError, match="swing must lie in"):
+        jl.SwingTwist((-1, 1), (1.0, 4.0))
+    with pytest.raises(ValueError, match="twist must be finite"):
+        jl.SwingTwist((np.nan, 1), (1.0, 1.0))
+    with pytest.raises(ValueError, match="twist must be a pair"):
+        jl.SwingTwist((-1, 0, 1), (1.0, 1.0))
+    with pytest.raises(ValueError, match=r"twist\[0\] must be <= twist\[1\]"):
+        jl.EllipticCylinder((1, -1), (1.0, 1.0))
+    with pytest.raises(ValueError, match="angles must have shape"):
+        jl.Ellipsoid((1.0, 1.0))
+    with pytest.raises(ValueError, match="space must be"):
+        jl.SwingTwist((-1, 1), (1, 1), space="euler")
+    with pytest.raises(ValueError, match="twist_axis"):
+        jl.SwingTwist((-1, 1), (1, 1), twist_axis="w")
+    with pytest.raises(ValueError, match=r"lower\[1\] must lie in"):
+        jl.EulerBox([-1, -2, -1], [1, 1, 1], "XYZ")
+    with pytest.raises(ValueError, match="frame must be a unit quaternion"):
+        jl.SwingTwist((-1, 1), (1, 1), frame=[2.0, 0, 0, 0])
+    lim = jl.SwingTwist((-1, 1), (1, 1))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        lim.clamp(jnp.zeros((5, 3)))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        jax.jit(lambda x: lim.clamp(x))(jnp.zeros(3))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_zero_nonfinite_and_nonunit(kind):
+    lim = make_limit(kind, np.random.default_rng(3))
+    bad = jnp.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
+    assert np.all(np.isnan(np.asarray(lim.clamp(bad))))
+    q = jnp.asarray(random_quats(50, seed=4))
+    assert quat_close_up_to_sign(lim.clamp(3.0 * q), lim.clamp(q)).max() <= 1e-12
+
+
+def test_batched_limits_and_jit_spellings():
+    rng = np.random.default_rng(0)
+    n = 7
+    lims = jl.SwingTwist(
+        twist=(jnp.asarray(rng.uniform(-1, 0, n)), jnp.asarray(rng.uniform(0, 1, n))),
+        swing=(jnp.asarray(rng.uniform(0.2, 1, n)), jnp.asarray(rng.uniform(0.2, 1, n))),
+    )
+    q = jnp.asarray(random_quats(n, seed=1))
+    out = jax.vmap(lambda lim, x: lim.clamp(x))(lims, q)
+    for i in range(n):
+        one = jl.SwingTwist((lims.twist[i, 0], lims.twist[i, 1]), (lims.swing[i, 0, 1], lims.swing[i, 1, 1]))
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(one.clamp(q[i])), atol=1e-14)
+    # broadcasting: one limit per joint without vmap
+    np.testing.assert_allclose(np.asarray(lims.clamp(q)), np.asarray(out), atol=1e-14)
+    lim = jl.SwingTwist((-1, 1), (0.5, 0.7))
+    ref = np.asarray(lim.clamp(q))
+    np.testing.assert_allclose(np.asarray(jax.jit(lim.clamp)(q)), ref, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(eqx.filter_jit(lim.clamp)(q)), ref, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda l_, x: l_.clamp(x))(lim, q)), ref, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(jax.jit(lim.violation)(q)), np.asarray(lim.violation(q)), atol=1e-14)
