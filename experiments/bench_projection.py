@@ -42,7 +42,7 @@ def _progress(msg):
     print(f"  .. {msg}", file=sys.stderr, flush=True)
 
 
-def accuracy(dim, dtype, n, seed=0):
+def accuracy(dim, dtype, n, seed=0, quick=False):
     """Max error / max(r) vs bisection and the smallest fixed step count reaching the floor."""
     sets = [hard_set(n, dim, seed), well_set(n // 4, dim, seed + 1), degenerate_set(dim, dtype)]
     p = np.concatenate([s[0] for s in sets]).astype(dtype).astype(np.float64)
@@ -51,7 +51,8 @@ def accuracy(dim, dtype, n, seed=0):
     ref = project_bisection(p, r)
     pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
     per_steps = {}
-    for ns in range(3, jl.default_steps(dim, dtype) + 2):
+    default = jl.default_steps(dim, dtype)
+    for ns in ([default - 1, default] if quick else range(3, default + 2)):
         c = np.asarray(jax.jit(lambda a, b: (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(
             a, b, n_steps=ns))(pj, rj), np.float64)
         per_steps[ns] = float((np.abs(c - ref).max(-1) / r.max(-1)).max())
@@ -104,7 +105,7 @@ def main(argv=None):
     for dim in (2, 3):
         for dtype in (np.float32, np.float64):
             row = {"dim": dim, "dtype": np.dtype(dtype).name}
-            row.update(accuracy(dim, dtype, n_acc))
+            row.update(accuracy(dim, dtype, n_acc, quick=args.quick))
             _progress(f"timing dim={dim} {row['dtype']}")
             row.update(timing(dim, dtype, n_time))
             results["rows"].append(row)

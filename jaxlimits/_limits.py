@@ -94,6 +94,8 @@ def _as_array(x, name: str, trailing: tuple[int, ...] = ()) -> Array:
         raise ValueError(f"{name} must be numbers, got {x!r}") from e
     if not jnp.issubdtype(a.dtype, jnp.floating):
         a = a.astype(jnp.result_type(float))
+    if getattr(a, "weak_type", False):  # Python floats: a strong dtype, so one compile serves all
+        a = jax.lax.convert_element_type(a, a.dtype)
     if trailing and a.shape[a.ndim - len(trailing):] != trailing:
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, trailing))}), got {a.shape}")
     return a

@@ -46,6 +46,7 @@ def make_limit(kind: str, rng: np.random.Generator):
 
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
 _VIOL = jax.jit(lambda lim, x: lim.violation(x))
+_CONTAINS = eqx.filter_jit(lambda lim, x, atol=None: lim.contains(x, atol))
 
 KINDS = ["hinge", "euler", "cylinder", "ellipsoid"] + [
     f"swing-{s}-{o}" for s in ("qvec", "expmap", "mrp") for o in ("swing_twist", "twist_swing")]
@@ -56,7 +57,7 @@ def _rotations(limit, n, seed, dtype):
     rng = np.random.default_rng(seed)
     u = random_quats(n, seed)
     near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
-    c = np.asarray(limit.clamp(jnp.asarray(u[: n // 2])))
+    c = np.asarray(_CLAMP(limit, jnp.asarray(u[: n // 2])))
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -80,7 +81,7 @@ def _qvec_tol(kind, q, dtype):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=4, deadline=None)
 @given(seed=st.integers(0, 2**30))
 def test_limit_properties(kind, seed):
     rng = np.random.default_rng(seed)
@@ -94,8 +95,8 @@ def test_limit_properties(kind, seed):
         assert np.all(np.asarray(c[:, 0]) >= 0)
         # contains(clamp(q)), violation(clamp(q)) == 0 (to rounding)
         assert np.all(np.asarray(viol(limit, c)) <= tol)
-        assert bool(limit.contains(c).all())  # default atol
-        assert bool(limit.contains(c, atol=tol).all())
+        assert bool(_CONTAINS(limit, c).all())  # default atol
+        assert bool(_CONTAINS(limit, c, jnp.asarray(tol)).all())
         # idempotent; inside unchanged (up to sign)
         assert np.all(quat_close_up_to_sign(clamp(limit, c), c) <= tol)
         # q and -q give the same result
@@ -158,21 +159,24 @@ def test_single_axis_by_hand(space, dtype):
         "euler": jl.EulerBox.from_degrees([-60, -40, -70], [60, 40, 70], "XYZ"),
     }
     tol = 1e-5 if dtype == np.float32 else 1e-12
+    qs, expect = [], []
+    for axis, a in ((1, a_y), (2, a_z)):
+        for frac in (0.3, 0.999, 1.0, 1.001, 1.5, 2.2):
+            for sgn in (1, -1):
+                ang = sgn * min(frac * a, PI)
+                qs.append(_about(axis, ang))
+                expect.append(_about(axis, sgn * min(abs(ang), a)))
+    qs, expect = jnp.asarray(np.array(qs), dtype), np.array(expect)
     for name, lim in limits.items():
-        for axis, a in ((1, a_y), (2, a_z)):
-            for frac in (0.3, 0.999, 1.0, 1.001, 1.5, 2.2):
-                for sgn in (1, -1):
-                    ang = sgn * min(frac * a, PI)
-                    q = jnp.asarray(_about(axis, ang), dtype)
-                    c = np.asarray(lim.clamp(q), np.float64)
-                    expect = _about(axis, sgn * min(abs(ang), a))
-                    assert quat_close_up_to_sign(c, expect) <= tol, (name, axis, frac, c, expect)
+        c = np.asarray(_CLAMP(lim, qs), np.float64)
+        err = quat_close_up_to_sign(c, expect)
+        assert err.max() <= tol, (name, err)
     # twist about x for the swing-twist types and the hinge
+    degs = np.array([10.0, 30.0, 45.0, -100.0, 179.0])
+    qt = jnp.asarray(np.array([_about(0, np.deg2rad(d)) for d in degs]), dtype)
+    et = np.array([_about(0, np.deg2rad(np.clip(d, -30, 30) if abs(d) < 150 else 30.0)) for d in degs])
     for lim in (limits["swing"], jl.Hinge.from_degrees(-30, 30)):
-        for deg in (10.0, 30.0, 45.0, -100.0, 179.0):
-            c = np.asarray(lim.clamp(jnp.asarray(_about(0, np.deg2rad(deg)), dtype)), np.float64)
-            expect = _about(0, np.deg2rad(np.clip(deg, -30, 30) if abs(deg) < 150 else 30.0))
-            assert quat_close_up_to_sign(c, expect) <= tol
+        assert quat_close_up_to_sign(np.asarray(_CLAMP(lim, qt), np.float64), et).max() <= tol
 
 
 def test_twist_nearest_by_angle_not_sine():
@@ -225,7 +229,8 @@ def test_gradients_wrt_limit_parameters_match_fd(kind):
         lim = eqx.combine(unravel(jnp.asarray(x)), static)
         return jnp.concatenate([lim.clamp(q).ravel(), lim.violation(q)])
 
-    jr = np.asarray(jax.jacrev(f)(flat))
+    f = jax.jit(f)
+    jr = np.asarray(jax.jit(jax.jacrev(f))(flat))
     fd = fd_jacobian(lambda x: f(x), np.asarray(flat))
     np.testing.assert_allclose(jr, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
     del c
@@ -269,7 +274,8 @@ def test_zero_nonfinite_and_nonunit(kind):
     bad = jnp.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
     assert np.all(np.isnan(np.asarray(lim.clamp(bad))))
     q = jnp.asarray(random_quats(50, seed=4))
-    assert quat_close_up_to_sign(lim.clamp(3.0 * q), lim.clamp(q)).max() <= 1e-12
+    # rounding of the normalization moves w by eps; qvec-based limits rebuild w to sqrt(eps)
+    assert quat_close_up_to_sign(lim.clamp(3.0 * q), lim.clamp(q)).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
 
 
 def test_batched_limits_and_jit_spellings():

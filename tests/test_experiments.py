@@ -1,0 +1,31 @@
+"""The experiments run end to end in --quick mode and write their results."""
+
+import json
+import os
+
+import numpy as np
+
+from experiments import __main__ as demo
+from experiments import bench_projection
+
+
+def test_demo_quick():
+    rows = demo.main(["--quick"])
+    assert len(rows) == 8
+    for r in rows:
+        assert r["grad_finite"]
+        assert r["max_violation_after_clamp_deg"] <= 0.5  # float32; qvec near π resolves to ~sqrt(eps)
+        assert 0 <= r["inside_fraction"] <= 1
+    assert os.path.exists(os.path.join(demo.RESULTS, "demo_quick.json"))
+
+
+def test_bench_projection_quick():
+    res = bench_projection.main(["--quick"])
+    assert len(res["rows"]) == 4
+    for r in res["rows"]:
+        tol = 2e-6 if r["dtype"] == "float32" else 1e-12
+        assert r["max_err_over_rmax"] <= tol
+        assert r["max_F_of_c"] <= 10 * np.finfo(r["dtype"]).eps
+        assert r["ns_fwd"] > 0 and r["optx_ns_fwd"] > 0
+    with open(os.path.join(bench_projection.RESULTS, "bench_projection_quick.json")) as f:
+        assert json.load(f)["quick"] is True
