@@ -11,8 +11,8 @@ from ._limits import JointLimit as JointLimit
 from ._limits import SwingTwist as SwingTwist
 from ._maps import axis_angle_to_quat as axis_angle_to_quat
 from ._maps import euler_to_quat as euler_to_quat
-from ._maps import expmap_to_qvec as expmap_to_qvec
 from ._maps import expmap_to_quat as expmap_to_quat
+from ._maps import expmap_to_qvec as expmap_to_qvec
 from ._maps import mrp_to_quat as mrp_to_quat
 from ._maps import quat_to_axis_angle as quat_to_axis_angle
 from ._maps import quat_to_euler as quat_to_euler

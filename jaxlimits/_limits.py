@@ -31,12 +31,13 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._maps import (
+    _expmap_scale,
+    _parse_seq,
     euler_to_quat,
     expmap_to_quat,
     mrp_to_quat,
     quat_to_euler,
     qvec_to_quat,
-    _parse_seq,
 )
 from ._projection import project_ellipse, project_ellipsoid
 from ._quaternion import (
@@ -181,8 +182,6 @@ def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
     if space == "mrp":
         return v / (1 + w)[..., None]
     # expmap: 2·atan2(|v|, w)/|v| · v, through the shared map (series near 0)
-    from ._maps import _expmap_scale
-
     q = jnp.concatenate([w[..., None], v, jnp.zeros_like(w)[..., None]], -1)
     return _expmap_scale(q)[..., None] * v
 
@@ -426,8 +425,9 @@ class EllipticCylinder(JointLimit):
         twist_axis: ``"x"``, ``"y"`` or ``"z"`` (static).
 
     If the two clamps together leave the unit ball (|v| > 1, only when both limits exceed
-    90°), the swing part is shrunk onto it, keeping the twist component; w = sqrt(1 - |v|²). At w = 0 (angle π) v and -v are the same rotation and the
-    closer of their two clamps is returned (for w <= 4·sqrt(eps)).
+    90°), the swing part is shrunk onto it, keeping the twist component; w = sqrt(1 - |v|²).
+    At w = 0 (angle π) v and -v are the same rotation and the closer of their two clamps is
+    returned (for w <= 4·sqrt(eps)).
     """
 
     twist: Array

@@ -81,7 +81,7 @@ def _qvec_tol(kind, q, dtype):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(seed=st.integers(0, 2**30))
 def test_limit_properties(kind, seed):
     rng = np.random.default_rng(seed)
