@@ -59,6 +59,18 @@ def accuracy(dim, dtype, n, seed=0, quick=False):
     c = np.asarray((jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(pj, rj), np.float64)
     err = np.abs(c - ref).max(-1) / r.max(-1)
     s = np.sum((c / r) ** 2, -1)
+    # optimality residual: angle between p - c and the normal at c, where it is resolvable
+    # (dist > 10 eps |c| / tol: a rounding error eps|c| of c tilts p - c by eps|c| / dist)
+    eps = np.finfo(dtype).eps
+    tol = 1e-4 if np.dtype(dtype) == np.float32 else 1e-10
+    d = p - c
+    nrm = c / r**2
+    nn = np.linalg.norm(nrm, axis=-1, keepdims=True)
+    nrm = nrm / np.where(nn > 0, nn, 1)
+    along = np.sum(d * nrm, -1)
+    tang = np.linalg.norm(d - along[:, None] * nrm, axis=-1)
+    res = (np.sum((p / r) ** 2, -1) > 1) & (np.linalg.norm(d, axis=-1) > 10 * eps * np.linalg.norm(c, axis=-1) / tol)
+    resid = np.arctan2(tang[res], along[res])
     _, _, steps = jax.jit(jl.projection_stats)(pj, rj)
     steps = np.asarray(steps)
     outside = np.sum((p / r) ** 2, -1) > 1
@@ -66,6 +78,8 @@ def accuracy(dim, dtype, n, seed=0, quick=False):
         "n_points": int(len(p)),
         "max_err_over_rmax": float(err.max()),
         "max_F_of_c": float((s - 1).max()),
+        "max_residual_rad": float(resid.max()),
+        "residual_points": int(res.sum()),
         "default_steps": jl.default_steps(dim, dtype),
         "err_by_fixed_steps": per_steps,
         "converged_steps_mean": float(steps[outside].mean()),
@@ -110,12 +124,12 @@ def main(argv=None):
             row.update(timing(dim, dtype, n_time))
             results["rows"].append(row)
     hdr = (f"{'dim':>3} {'dtype':>7} {'N':>8} {'max err/r':>10} {'F(c)':>9} {'steps':>5} "
-           f"{'conv mean/max':>13} {'ns fwd':>7} {'ns f+vjp':>8} {'optx fwd':>8} {'optx f+vjp':>10} "
+           f"{'resid rad':>9} {'conv mean/max':>13} {'ns fwd':>7} {'ns f+vjp':>8} {'optx fwd':>8} {'optx f+vjp':>10} "
            f"{'optx it mean/max':>16}")
     print(hdr)
     for r in results["rows"]:
         print(f"{r['dim']:>3} {r['dtype']:>7} {r['n_points']:>8} {r['max_err_over_rmax']:>10.2e} "
-              f"{r['max_F_of_c']:>9.1e} {r['default_steps']:>5} "
+              f"{r['max_F_of_c']:>9.1e} {r['default_steps']:>5} {r['max_residual_rad']:>9.1e} "
               f"{r['converged_steps_mean']:>6.2f}/{r['converged_steps_max']:<6} {r['ns_fwd']:>7.1f} "
               f"{r['ns_fwd_vjp']:>8.1f} {r['optx_ns_fwd']:>8.1f} {r['optx_ns_fwd_vjp']:>10.1f} "
               f"{r['optx_steps_mean']:>9.2f}/{r['optx_steps_max']:<6}")

@@ -26,6 +26,7 @@ def test_bench_projection_quick():
         tol = 2e-6 if r["dtype"] == "float32" else 1e-12
         assert r["max_err_over_rmax"] <= tol
         assert r["max_F_of_c"] <= 10 * np.finfo(r["dtype"]).eps
+        assert r["max_residual_rad"] <= (1e-4 if r["dtype"] == "float32" else 1e-10)
         assert r["ns_fwd"] > 0 and r["optx_ns_fwd"] > 0
     with open(os.path.join(bench_projection.RESULTS, "bench_projection_quick.json")) as f:
         assert json.load(f)["quick"] is True
