@@ -150,16 +150,15 @@ def _outside_jvp(n_steps, primals, tangents):
     return (c, t), (dc, dt)
 
 
-def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None):
+def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None, dim: int):
     point = _as_float(point)
     radii = _as_float(radii)
     dtype = jnp.result_type(point, radii)
     point, radii = point.astype(dtype), radii.astype(dtype)
-    n = point.shape[-1] if point.ndim else 0
-    if point.ndim == 0 or radii.ndim == 0 or point.shape[-1] != radii.shape[-1] or n not in (2, 3):
+    n = dim
+    if point.ndim == 0 or radii.ndim == 0 or point.shape[-1] != n or radii.shape[-1] != n:
         raise ValueError(
-            f"point and radii must have shapes (..., {n if n in (2, 3) else '2 or 3'}), got "
-            f"{tuple(point.shape)} and {tuple(radii.shape)}"
+            f"point and radii must have shapes (..., {n}), got {tuple(point.shape)} and {tuple(radii.shape)}"
         )
     shape = jnp.broadcast_shapes(point.shape, radii.shape)
     point, radii = jnp.broadcast_to(point, shape), jnp.broadcast_to(radii, shape)
@@ -199,7 +198,7 @@ def project_ellipse(
         ``(..., 2)``: ``point`` itself if inside or on the boundary, else the closest boundary
         point. Differentiable in point and radii (implicit), finite gradients everywhere.
     """
-    return _project(point, radii, None, n_steps)[0]
+    return _project(point, radii, None, n_steps, 2)[0]
 
 
 def project_ellipsoid(
@@ -207,7 +206,7 @@ def project_ellipsoid(
 ) -> Float[Array, "*batch 3"]:
     """Closest point of the solid ellipsoid ``Σ (c_i/r_i)² <= 1``; as :func:`project_ellipse`
     with ``(..., 3)`` shapes."""
-    return _project(point, radii, None, n_steps)[0]
+    return _project(point, radii, None, n_steps, 3)[0]
 
 
 def project_ellipse_warm(
@@ -223,14 +222,14 @@ def project_ellipse_warm(
     at 4000 frames 3 steps are exact. The result is always inside or on the boundary. Gradients use the implicit
     formula at the returned t (exact once converged); ``t_prev`` gets no gradient.
     """
-    return _project(point, radii, jnp.asarray(t_prev), n_steps)
+    return _project(point, radii, jnp.asarray(t_prev), n_steps, 2)
 
 
 def project_ellipsoid_warm(
     point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 3
 ) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
     """3D version of :func:`project_ellipse_warm`."""
-    return _project(point, radii, jnp.asarray(t_prev), n_steps)
+    return _project(point, radii, jnp.asarray(t_prev), n_steps, 3)
 
 
 def projection_stats(

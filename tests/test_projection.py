@@ -152,10 +152,12 @@ def test_nan_and_bad_input():
     assert not np.isfinite(np.asarray(out)[1]).all() or np.isfinite(np.asarray(out)[1]).all()
     bad_r = jl.project_ellipse(jnp.array([2.0, 0.0]), jnp.array([0.0, 1.0]))
     assert np.all(np.isnan(np.asarray(bad_r)))
-    with pytest.raises(ValueError, match=r"got \(3,\) and \(2,\)"):
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2\), got \(3,\) and \(2,\)"):
         jl.project_ellipse(jnp.zeros(3), jnp.ones(2))
-    with pytest.raises(ValueError, match="2 or 3"):
-        jl.project_ellipse(jnp.zeros(4), jnp.ones(4))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
+        jl.project_ellipse(jnp.zeros(3), jnp.ones(3))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        jl.project_ellipsoid(jnp.zeros(2), jnp.ones(2))
 
 
 def test_warm_start_in_scan_tracks_cold_solution():
