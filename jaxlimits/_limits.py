@@ -139,6 +139,17 @@ def _swing_radii(x, name: str) -> Array:
     raise ValueError(f"{name} must have shape (..., 2) or (..., 2, 2), got {a.shape}")
 
 
+def _twist_swing_params(twist, swing) -> tuple[Array, Array]:
+    """Validated ``twist (..., 2)`` in [-π, π] with lo <= hi, and ``swing (..., 2, 2)`` in (0, π]."""
+    lo, hi = _interval(twist, "twist")
+    _check_range("twist", lo, -PI, PI)
+    _check_range("twist", hi, -PI, PI)
+    _check_order("twist[0]", lo, "twist[1]", hi)
+    swing = _swing_radii(swing, "swing")
+    _check_range("swing", swing, 0.0, PI, open_lo=True)
+    return jnp.stack(jnp.broadcast_arrays(lo, hi), -1), swing
+
+
 def _axis_index(twist_axis) -> int:
     if isinstance(twist_axis, str) and twist_axis.lower() in _NAMED:
         return _NAMED[twist_axis.lower()]
@@ -368,13 +379,7 @@ class SwingTwist(JointLimit):
             raise ValueError(f"space must be 'qvec', 'expmap' or 'mrp', got {space!r}")
         if order not in ("swing_twist", "twist_swing"):
             raise ValueError(f"order must be 'swing_twist' or 'twist_swing', got {order!r}")
-        lo, hi = _interval(twist, "twist")
-        _check_range("twist", lo, -PI, PI)
-        _check_range("twist", hi, -PI, PI)
-        _check_order("twist[0]", lo, "twist[1]", hi)
-        self.twist = jnp.stack(jnp.broadcast_arrays(lo, hi), -1)
-        self.swing = _swing_radii(swing, "swing")
-        _check_range("swing", self.swing, 0.0, PI, open_lo=True)
+        self.twist, self.swing = _twist_swing_params(twist, swing)
         if frame is not None:
             frame = _as_array(frame, "frame", (4,))
             f = _concrete(frame)
@@ -436,13 +441,7 @@ class EllipticCylinder(JointLimit):
 
     def __init__(self, twist, swing, *, twist_axis="x"):
         _axis_index(twist_axis)
-        lo, hi = _interval(twist, "twist")
-        _check_range("twist", lo, -PI, PI)
-        _check_range("twist", hi, -PI, PI)
-        _check_order("twist[0]", lo, "twist[1]", hi)
-        self.twist = jnp.stack(jnp.broadcast_arrays(lo, hi), -1)
-        self.swing = _swing_radii(swing, "swing")
-        _check_range("swing", self.swing, 0.0, PI, open_lo=True)
+        self.twist, self.swing = _twist_swing_params(twist, swing)
         self.twist_axis = twist_axis.lower()
 
     @classmethod
