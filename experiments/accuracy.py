@@ -23,9 +23,9 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
+from experiments.problems import KINDS, all_seqs, make_limit, random_quats, singular_quats  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 
 def _sign_err(a, b):
@@ -34,7 +34,6 @@ def _sign_err(a, b):
 
 
 def maps_table(n):
-    from helpers import all_seqs, random_quats, singular_quats
 
     q64 = np.concatenate([random_quats(n, seed=0), singular_quats()])
     rot = Rotation.from_quat(np.roll(q64, -1, -1))
@@ -84,7 +83,6 @@ def maps_table(n):
 
 
 def limits_table(n):
-    from test_limits import KINDS, make_limit
 
     q64 = np.random.default_rng(0).normal(size=(n, 4))
     rows = []

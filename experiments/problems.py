@@ -1,8 +1,13 @@
-"""Independent float64 NumPy references used by the tests and experiments."""
+"""Independent float64 NumPy references and problem samplers used by the tests and experiments."""
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+import jaxlimits as jl
+
+PI = np.pi
 
 
 def project_bisection(point, radii, iters: int = 2100):
@@ -107,3 +112,85 @@ def degenerate_set(dim: int, dtype=np.float64):
                 pts.append(c * s)
                 rads.append(r)
     return np.array(pts), np.array(rads)
+
+
+# ---- rotation samplers ----
+
+def random_quats(n: int, seed: int = 0) -> np.ndarray:
+    """Uniform random unit quaternions (w, x, y, z), float64, random signs."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _axes(rng, n):
+    a = rng.normal(size=(n, 3))
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def singular_quats(seed: int = 1) -> np.ndarray:
+    """Identity, tiny angles, angles near and at π, w = 0, the x-swing singularity (w = x = 0),
+    rotations about the coordinate axes, gimbal locks of every Euler sequence, and negatives."""
+    rng = np.random.default_rng(seed)
+    out = [np.array([[1.0, 0, 0, 0]])]
+    axes = np.concatenate([np.eye(3), _axes(rng, 8)])
+    for ang in [1e-12, 1e-8, 1e-4, 0.5, np.pi / 2, np.pi - 1e-4, np.pi - 1e-7, np.pi]:
+        out.append(np.concatenate([np.full((len(axes), 1), np.cos(ang / 2)),
+                                   np.sin(ang / 2) * axes], 1))
+    # w = 0 and the swing singularity about x (w = x = 0)
+    v = _axes(rng, 8)
+    out.append(np.concatenate([np.zeros((8, 1)), v], 1))
+    yz = rng.normal(size=(8, 2))
+    yz /= np.linalg.norm(yz, axis=1, keepdims=True)
+    out.append(np.concatenate([np.zeros((8, 2)), yz], 1))
+    # gimbal lock for every sequence: middle angle at its lock values
+    for seq in all_seqs():
+        proper = seq[0].lower() == seq[2].lower()
+        for mid in ([0.0, np.pi] if proper else [np.pi / 2, -np.pi / 2]):
+            for a, c in rng.uniform(-np.pi, np.pi, (3, 2)):
+                xyzw = Rotation.from_euler(seq, [a, mid, c]).as_quat()
+                out.append(np.roll(xyzw, 1)[None])
+    q = np.concatenate(out)
+    return np.concatenate([q, -q])
+
+
+def all_seqs() -> list[str]:
+    tb = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"]
+    pr = ["xyx", "xzx", "yxy", "yzy", "zxz", "zyz"]
+    low = tb + pr
+    return low + [s.upper() for s in low]
+
+
+# ---- random limits ----
+
+KINDS = ["hinge", "euler", "cylinder", "ellipsoid"] + [
+    f"swing-{s}-{o}" for s in ("qvec", "expmap", "mrp") for o in ("swing_twist", "twist_swing")]
+
+
+def make_limit(kind: str, rng: np.random.Generator):
+    """A random limit of the given kind (ranges inside the validated ones)."""
+    lo = rng.uniform(-PI, PI * 0.5)
+    hi = rng.uniform(lo, PI)
+    a1, a2 = rng.uniform(0.05, PI, 2)
+    if kind == "hinge":
+        return jl.Hinge(lo, hi, axis=rng.choice(["x", "y", "z"]))
+    if kind == "euler":
+        seq = rng.choice(["XYZ", "zyx", "ZXZ", "yxy"])
+        proper = seq[0].lower() == seq[2].lower()
+        mlo, mhi = (0.0, PI) if proper else (-PI / 2, PI / 2)
+        m = np.sort(rng.uniform(mlo, mhi, 2))
+        o = np.sort(rng.uniform(-PI, PI, (2, 2)), axis=1)
+        return jl.EulerBox([o[0, 0], m[0], o[1, 0]], [o[0, 1], m[1], o[1, 1]], seq=str(seq))
+    if kind.startswith("swing"):
+        _, space, order = kind.split("-")
+        swing = (a1, (a2, rng.uniform(0.05, PI))) if rng.uniform() < 0.5 else (a1, a2)
+        frame = None
+        if rng.uniform() < 0.3:
+            frame = random_quats(1, seed=int(rng.integers(1 << 30)))[0]
+        return jl.SwingTwist((lo, hi), swing, twist_axis=str(rng.choice(["x", "y", "z"])), space=space,
+                             order=order, frame=frame)
+    if kind == "cylinder":
+        return jl.EllipticCylinder((lo, hi), (a1, a2), twist_axis=str(rng.choice(["x", "y", "z"])))
+    if kind == "ellipsoid":
+        return jl.Ellipsoid(rng.uniform(0.05, PI, 3))
+    raise ValueError(kind)

@@ -11,45 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxlimits as jl
+from experiments.problems import KINDS, make_limit
 
 PI = np.pi
-
-
-def make_limit(kind: str, rng: np.random.Generator):
-    """A random limit of the given kind (ranges inside the validated ones)."""
-    lo = rng.uniform(-PI, PI * 0.5)
-    hi = rng.uniform(lo, PI)
-    a1, a2 = rng.uniform(0.05, PI, 2)
-    if kind == "hinge":
-        return jl.Hinge(lo, hi, axis=rng.choice(["x", "y", "z"]))
-    if kind == "euler":
-        seq = rng.choice(["XYZ", "zyx", "ZXZ", "yxy"])
-        proper = seq[0].lower() == seq[2].lower()
-        mlo, mhi = (0.0, PI) if proper else (-PI / 2, PI / 2)
-        m = np.sort(rng.uniform(mlo, mhi, 2))
-        o = np.sort(rng.uniform(-PI, PI, (2, 2)), axis=1)
-        return jl.EulerBox([o[0, 0], m[0], o[1, 0]], [o[0, 1], m[1], o[1, 1]], seq=str(seq))
-    if kind.startswith("swing"):
-        _, space, order = kind.split("-")
-        swing = (a1, (a2, rng.uniform(0.05, PI))) if rng.uniform() < 0.5 else (a1, a2)
-        frame = None
-        if rng.uniform() < 0.3:
-            frame = random_quats(1, seed=int(rng.integers(1 << 30)))[0]
-        return jl.SwingTwist((lo, hi), swing, twist_axis=str(rng.choice(["x", "y", "z"])), space=space,
-                             order=order, frame=frame)
-    if kind == "cylinder":
-        return jl.EllipticCylinder((lo, hi), (a1, a2), twist_axis=str(rng.choice(["x", "y", "z"])))
-    if kind == "ellipsoid":
-        return jl.Ellipsoid(rng.uniform(0.05, PI, 3))
-    raise ValueError(kind)
 
 
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
 _VIOL = jax.jit(lambda lim, x: lim.violation(x))
 _CONTAINS = eqx.filter_jit(lambda lim, x, atol=None: lim.contains(x, atol))
-
-KINDS = ["hinge", "euler", "cylinder", "ellipsoid"] + [
-    f"swing-{s}-{o}" for s in ("qvec", "expmap", "mrp") for o in ("swing_twist", "twist_swing")]
 
 
 def _rotations(limit, n, seed, dtype):
@@ -219,7 +188,6 @@ def test_gradients_wrt_limit_parameters_match_fd(kind):
     rng = np.random.default_rng(7)
     limit = make_limit(kind, rng)
     q = jnp.asarray(random_quats(64, seed=8))
-    c = limit.clamp(q)
     # away from the boundary: rotations that are clearly outside (violation > 1e-3)
     q = q[np.asarray(limit.violation(q)) > 1e-3][:16]
     params, static = eqx.partition(limit, eqx.is_array)
@@ -233,7 +201,6 @@ def test_gradients_wrt_limit_parameters_match_fd(kind):
     jr = np.asarray(jax.jit(jax.jacrev(f))(flat))
     fd = fd_jacobian(lambda x: f(x), np.asarray(flat))
     np.testing.assert_allclose(jr, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
-    del c
 
 
 def test_bad_input_errors():

@@ -229,7 +229,6 @@ def test_jacobians_match_finite_differences(name):
     # Away from the discontinuity sets named in the docstrings: random rotations with w > 0.1,
     # angle > 1e-3 and Euler middle angles away from lock.
     f = SCALAR_MAPS[name]
-    rng = np.random.default_rng(11)
     q = random_quats(40, seed=12)
     q = q * np.sign(q[:, :1])
     q = q[(q[:, 0] > 0.1) & (q[:, 0] < 0.999)]
@@ -240,7 +239,6 @@ def test_jacobians_match_finite_differences(name):
         np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
         fd = fd_jacobian(lambda y: f(jnp.asarray(y)), qi)
         np.testing.assert_allclose(jr, fd, rtol=1e-6, atol=1e-6 * max(1, np.abs(fd).max()))
-    del rng
 
 
 BATCH_SHAPES = [(), (1,), (3, 1, 2)]

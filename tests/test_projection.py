@@ -147,9 +147,14 @@ def test_vmap_and_broadcasting(shape):
 
 
 def test_nan_and_bad_input():
-    out = jl.project_ellipse(jnp.array([[np.nan, 1.0], [np.inf, 0.0]]), jnp.array([1.0, 0.5]))
-    assert np.isnan(np.asarray(out)[0]).all()
-    assert not np.isfinite(np.asarray(out)[1]).all() or np.isfinite(np.asarray(out)[1]).all()
+    # non-finite points (NaN or inf in any coordinate) give NaN, never a silent finite answer
+    pts = jnp.array([[np.nan, 1.0], [np.inf, 0.0], [np.inf, 1.0], [-np.inf, np.inf]])
+    out = jl.project_ellipse(pts, jnp.array([1.0, 0.5]))
+    assert np.isnan(np.asarray(out)).all()
+    assert np.isnan(np.asarray(jl.project_ellipsoid(jnp.array([np.inf, 0.0, 0.0]), jnp.ones(3)))).all()
+    # the largest finite points are still projected
+    np.testing.assert_allclose(np.asarray(jl.project_ellipse(jnp.array([1e300, 0.0]), jnp.array([1.0, 0.5]))),
+                               [1.0, 0.0])
     bad_r = jl.project_ellipse(jnp.array([2.0, 0.0]), jnp.array([0.0, 1.0]))
     assert np.all(np.isnan(np.asarray(bad_r)))
     with pytest.raises(ValueError, match=r"\(\.\.\., 2\), got \(3,\) and \(2,\)"):
