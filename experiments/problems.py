@@ -163,7 +163,7 @@ def all_seqs() -> list[str]:
 
 # ---- random limits ----
 
-KINDS = ["hinge", "euler", "cylinder", "ellipsoid"] + [
+KINDS = ["hinge", "euler", "cylinder", "ellipsoid", "hull", "swinghull"] + [
     f"swing-{s}-{o}" for s in ("qvec", "expmap", "mrp") for o in ("swing_twist", "twist_swing")]
 
 
@@ -181,7 +181,7 @@ def make_limit(kind: str, rng: np.random.Generator):
         m = np.sort(rng.uniform(mlo, mhi, 2))
         o = np.sort(rng.uniform(-PI, PI, (2, 2)), axis=1)
         return jl.EulerBox([o[0, 0], m[0], o[1, 0]], [o[0, 1], m[1], o[1, 1]], seq=str(seq))
-    if kind.startswith("swing"):
+    if kind.startswith("swing-"):
         _, space, order = kind.split("-")
         swing = (a1, (a2, rng.uniform(0.05, PI))) if rng.uniform() < 0.5 else (a1, a2)
         frame = None
@@ -193,4 +193,22 @@ def make_limit(kind: str, rng: np.random.Generator):
         return jl.EllipticCylinder((lo, hi), (a1, a2), twist_axis=str(rng.choice(["x", "y", "z"])))
     if kind == "ellipsoid":
         return jl.Ellipsoid(rng.uniform(0.05, PI, 3))
+    if kind in ("hull", "swinghull"):
+        # rotations scattered around a random centre, spread from 0.05 rad up to π (n in 1..32;
+        # small n gives point / segment / flat hulls)
+        n = int(rng.choice([1, 2, 3, 4, 8, 32]))
+        centre = random_quats(1, seed=int(rng.integers(1 << 30)))[0]
+        spread = rng.uniform(0.05, PI)
+        axis = rng.normal(size=(n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        ang = spread * rng.uniform(0, 1, (n, 1))
+        d = np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * axis], 1)
+        w0, v0 = centre[0], centre[1:]
+        pts = np.concatenate([w0 * d[:, :1] - d[:, 1:] @ v0[:, None],
+                              w0 * d[:, 1:] + d[:, :1] * v0 + np.cross(v0, d[:, 1:])], 1)
+        if kind == "hull":
+            return jl.ConvexHull(pts)
+        return jl.SwingHull((lo, hi), pts, twist_axis=str(rng.choice(["x", "y", "z"])),
+                            space=str(rng.choice(["qvec", "expmap", "mrp"])),
+                            order=str(rng.choice(["swing_twist", "twist_swing"])))
     raise ValueError(kind)

@@ -3,11 +3,20 @@
 Quaternions are ``(..., 4)`` arrays, scalar first ``(w, x, y, z)``; angles in radians.
 """
 
+from ._gjk import AffineShape as AffineShape
+from ._gjk import ConvexShape as ConvexShape
+from ._gjk import EllipsoidShape as EllipsoidShape
+from ._gjk import GJKInfo as GJKInfo
+from ._gjk import MinkowskiSum as MinkowskiSum
+from ._gjk import Polytope as Polytope
+from ._gjk import project_convex as project_convex
+from ._limits import ConvexHull as ConvexHull
 from ._limits import Ellipsoid as Ellipsoid
 from ._limits import EllipticCylinder as EllipticCylinder
 from ._limits import EulerBox as EulerBox
 from ._limits import Hinge as Hinge
 from ._limits import JointLimit as JointLimit
+from ._limits import SwingHull as SwingHull
 from ._limits import SwingTwist as SwingTwist
 from ._maps import axis_angle_to_quat as axis_angle_to_quat
 from ._maps import euler_to_quat as euler_to_quat

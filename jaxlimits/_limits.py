@@ -1,4 +1,4 @@
-"""Joint-limit types: Hinge, EulerBox, SwingTwist, EllipticCylinder, Ellipsoid.
+"""Joint-limit types: Hinge, EulerBox, SwingTwist, EllipticCylinder, Ellipsoid, ConvexHull, SwingHull.
 
 Every limit is an immutable ``equinox.Module``: its numbers are arrays (differentiable, so limits
 can be learned; a leading batch axis gives one limit per joint), its configuration (axis, space,
@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._gjk import Polytope, project_convex
 from ._maps import (
     _expmap_scale,
     _parse_seq,
@@ -52,7 +53,7 @@ from ._quaternion import (
 )
 from ._swing_twist import _NAMED, _decompose, _twist_parts, _twist_quat, clamp_angle
 
-__all__ = ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "JointLimit"]
+__all__ = ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "ConvexHull", "SwingHull", "JointLimit"]
 
 PI = math.pi
 
@@ -139,15 +140,37 @@ def _swing_radii(x, name: str) -> Array:
     raise ValueError(f"{name} must have shape (..., 2) or (..., 2, 2), got {a.shape}")
 
 
-def _twist_swing_params(twist, swing) -> tuple[Array, Array]:
-    """Validated ``twist (..., 2)`` in [-π, π] with lo <= hi, and ``swing (..., 2, 2)`` in (0, π]."""
+def _twist_param(twist) -> Array:
+    """Validated ``twist (..., 2)`` in [-π, π] with lo <= hi."""
     lo, hi = _interval(twist, "twist")
     _check_range("twist", lo, -PI, PI)
     _check_range("twist", hi, -PI, PI)
     _check_order("twist[0]", lo, "twist[1]", hi)
-    swing = _swing_radii(swing, "swing")
-    _check_range("swing", swing, 0.0, PI, open_lo=True)
-    return jnp.stack(jnp.broadcast_arrays(lo, hi), -1), swing
+    return jnp.stack(jnp.broadcast_arrays(lo, hi), -1)
+
+
+def _twist_swing_params(twist, swing) -> tuple[Array, Array]:
+    """Validated ``twist (..., 2)`` in [-π, π] with lo <= hi, and ``swing (..., 2, 2)`` in (0, π]."""
+    swing_r = _swing_radii(swing, "swing")
+    _check_range("swing", swing_r, 0.0, PI, open_lo=True)
+    return _twist_param(twist), swing_r
+
+
+def _check_unit_frame(frame) -> Array | None:
+    if frame is None:
+        return None
+    frame = _as_array(frame, "frame", (4,))
+    f = _concrete(frame)
+    if f is not None and (not np.all(np.isfinite(f)) or np.any(np.abs(np.linalg.norm(f, axis=-1) - 1) > 1e-6)):
+        raise ValueError(f"frame must be a unit quaternion (w, x, y, z), got {frame!r}")
+    return frame
+
+
+def _check_space_order(space: str, order: str) -> None:
+    if space not in _SPACE_RADIUS:
+        raise ValueError(f"space must be 'qvec', 'expmap' or 'mrp', got {space!r}")
+    if order not in ("swing_twist", "twist_swing"):
+        raise ValueError(f"order must be 'swing_twist' or 'twist_swing', got {order!r}")
 
 
 def _axis_index(twist_axis) -> int:
@@ -344,7 +367,43 @@ class EulerBox(JointLimit):
 # ----------------------------------------------------------------------------- swing-twist
 
 
-class SwingTwist(JointLimit):
+class _SwingTwistBase(JointLimit):
+    """Shared pipeline of the swing-twist limits: frame, decomposition, twist clamp, recompose;
+    subclasses supply the swing's 2D projection in ``space`` (``_project_swing``)."""
+
+    twist: Array  # (..., 2)
+    frame: Array | None
+    twist_axis: str = eqx.field(static=True)
+    space: str = eqx.field(static=True)
+    order: str = eqx.field(static=True)
+
+    def _project_swing(self, u: Array) -> Array:  # (..., 2) in ``space`` -> admissible (..., 2)
+        raise NotImplementedError
+
+    def _clamp(self, q):
+        dtype = q.dtype
+        if self.frame is not None:
+            f = self.frame.astype(dtype)
+            q = quat_mul(quat_conj(f), q)
+        axis = _axis_index(self.twist_axis)
+        jk = ((axis + 1) % 3, (axis + 2) % 3)
+        swing_first = self.order == "swing_twist"
+        s, _ = _decompose(q, axis, swing_first)
+        tw, tp, _, _ = _twist_parts(q, axis)
+        tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
+        theta = _twist_angle(tw * tw_sign, tp * tw_sign)
+        tl = self.twist.astype(dtype)
+        theta = clamp_angle(theta, tl[..., 0], tl[..., 1])
+        twist = _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), axis)
+        u = self._project_swing(_swing_to_space(s, jk, self.space))
+        sc = _space_to_swing(u, axis, jk, self.space)
+        out = quat_mul(sc, twist) if swing_first else quat_mul(twist, sc)
+        if self.frame is not None:
+            out = quat_mul(f, out)
+        return out
+
+
+class SwingTwist(_SwingTwistBase):
     """Swing-twist limit: twist interval about ``twist_axis``, swing inside an elliptical disk.
 
     Args:
@@ -366,26 +425,13 @@ class SwingTwist(JointLimit):
             ``F ⊗ ·``, so the limit's centre is F and its axes are F's.
     """
 
-    twist: Array  # (..., 2)
     swing: Array  # (..., 2, 2): [swing axis][negative side, positive side], radians
-    frame: Array | None
-    twist_axis: str = eqx.field(static=True, default="x")
-    space: str = eqx.field(static=True, default="qvec")
-    order: str = eqx.field(static=True, default="swing_twist")
 
     def __init__(self, twist, swing, *, twist_axis="x", space="qvec", order="swing_twist", frame=None):
         _axis_index(twist_axis)
-        if space not in _SPACE_RADIUS:
-            raise ValueError(f"space must be 'qvec', 'expmap' or 'mrp', got {space!r}")
-        if order not in ("swing_twist", "twist_swing"):
-            raise ValueError(f"order must be 'swing_twist' or 'twist_swing', got {order!r}")
+        _check_space_order(space, order)
         self.twist, self.swing = _twist_swing_params(twist, swing)
-        if frame is not None:
-            frame = _as_array(frame, "frame", (4,))
-            f = _concrete(frame)
-            if f is not None and (not np.all(np.isfinite(f)) or np.any(np.abs(np.linalg.norm(f, axis=-1) - 1) > 1e-6)):
-                raise ValueError(f"frame must be a unit quaternion (w, x, y, z), got {frame!r}")
-        self.frame = frame
+        self.frame = _check_unit_frame(frame)
         self.twist_axis, self.space, self.order = twist_axis.lower(), space, order
 
     @classmethod
@@ -393,28 +439,8 @@ class SwingTwist(JointLimit):
         deg = lambda x: jax.tree_util.tree_map(np.deg2rad, x)  # noqa: E731
         return cls(deg(twist), deg(swing), **kwargs)
 
-    def _clamp(self, q):
-        dtype = q.dtype
-        if self.frame is not None:
-            f = self.frame.astype(dtype)
-            q = quat_mul(quat_conj(f), q)
-        axis = _axis_index(self.twist_axis)
-        jk = ((axis + 1) % 3, (axis + 2) % 3)
-        swing_first = self.order == "swing_twist"
-        s, _ = _decompose(q, axis, swing_first)
-        tw, tp, _, _ = _twist_parts(q, axis)
-        tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
-        theta = _twist_angle(tw * tw_sign, tp * tw_sign)
-        tl = self.twist.astype(dtype)
-        theta = clamp_angle(theta, tl[..., 0], tl[..., 1])
-        twist = _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), axis)
-        radius = _SPACE_RADIUS[self.space](self.swing.astype(dtype))
-        u = _project_quadrants(_swing_to_space(s, jk, self.space), radius)
-        sc = _space_to_swing(u, axis, jk, self.space)
-        out = quat_mul(sc, twist) if swing_first else quat_mul(twist, sc)
-        if self.frame is not None:
-            out = quat_mul(f, out)
-        return out
+    def _project_swing(self, u):
+        return _project_quadrants(u, _SPACE_RADIUS[self.space](self.swing.astype(u.dtype)))
 
 
 # ----------------------------------------------------------------------------- volume limits
@@ -450,15 +476,7 @@ class EllipticCylinder(JointLimit):
         return cls(deg(twist), deg(swing), **kwargs)
 
     def _clamp(self, q):
-        # At w = 0, v and -v are the same rotation but the cylinder (asymmetric twist interval)
-        # may hold only one of them: take the closer of the two clamps there (w within
-        # 4·sqrt(eps) of 0, the noise level of w = sqrt(1 - |v|²)).
-        o1 = self._clamp_vec(q[..., 1:])
-        o2 = self._clamp_vec(-q[..., 1:])
-        d1 = jnp.abs(jnp.sum(q * o1, -1))
-        d2 = jnp.abs(jnp.sum(q * o2, -1))
-        use2 = (q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))) & (d2 > d1)
-        return jnp.where(use2[..., None], o2, o1)
+        return _closer_of_antipodes(q, self._clamp_vec)
 
     def _clamp_vec(self, v):
         dtype = v.dtype
@@ -477,6 +495,21 @@ class EllipticCylinder(JointLimit):
         comp = [None, None, None]
         comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
         return qvec_to_quat(jnp.stack(comp, -1))
+
+
+def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
+    """``clamp_vec(v)`` of the quaternion vector, and at w = 0 also of -v, the closer of the two.
+
+    At w = 0, v and -v are the same rotation but a set that is not symmetric about the origin
+    may hold only one of them: take the closer of the two clamps there (w within 4·sqrt(eps) of
+    0, the noise level of w = sqrt(1 - |v|²)).
+    """
+    o1 = clamp_vec(q[..., 1:])
+    o2 = clamp_vec(-q[..., 1:])
+    d1 = jnp.abs(jnp.sum(q * o1, -1))
+    d2 = jnp.abs(jnp.sum(q * o2, -1))
+    use2 = (q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))) & (d2 > d1)
+    return jnp.where(use2[..., None], o2, o1)
 
 
 def _vec_to_quat_onto_ball(v: Array) -> Array:
@@ -507,3 +540,97 @@ class Ellipsoid(JointLimit):
     def _clamp(self, q):
         c = project_ellipsoid(q[..., 1:], jnp.sin(self.angles.astype(q.dtype) / 2))
         return _vec_to_quat_onto_ball(c)
+
+
+# ----------------------------------------------------------------------------- convex hulls (GJK)
+
+
+def _hull_points(points, name: str, dim: int, bound: float) -> Array:
+    """``(n, dim)`` finite points with norm <= bound (small rounding excess is pulled back)."""
+    a = _as_array(points, name)
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] != dim:
+        raise ValueError(f"{name} must have shape (n, {dim}) with n >= 1, got {a.shape}")
+    v = _concrete(a)
+    if v is not None:
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be finite")
+        n = np.linalg.norm(v, axis=-1)
+        if np.any(n > bound * (1 + 1e-6)):
+            raise ValueError(f"{name} must have norm <= {bound:.6g} (inside the space), got max {n.max():.6g}")
+    n2 = jnp.sum(a * a, -1, keepdims=True)
+    return jnp.where(n2 > bound**2, a * (bound * jax.lax.rsqrt(jnp.where(n2 > bound**2, n2, 1))), a)
+
+
+class ConvexHull(JointLimit):
+    """The quaternion vector v (w >= 0) clamped to the convex hull of given rotations.
+
+    Args:
+        points: ``(n, 4)`` unit quaternions (e.g. measured poses; sign does not matter, each is
+            made canonical and its vector part taken) or ``(n, 3)`` quaternion vectors
+            (norm <= 1), n >= 1. Degenerate hulls (one point, collinear, coplanar) are allowed.
+        max_iters: GJK cap (static), see :func:`project_convex`.
+
+    ``clamp`` returns the rotation whose quaternion vector is the hull's closest point to v
+    (hull ⊂ unit ball, so w = sqrt(1 - |c|²) exists); at w = 0 the closer of the clamps of v and
+    -v. Gradients w.r.t. q and the points (through the active vertex / edge / face). One hull
+    per object; vmap over a function of the points for several joints.
+    """
+
+    points: Float[Array, "n 3"]
+    max_iters: int = eqx.field(static=True)
+
+    def __init__(self, points, *, max_iters: int = 64):
+        a = _as_array(points, "points")
+        if a.ndim == 2 and a.shape[1] == 4:
+            a = quat_canonical(quat_normalize(a))[:, 1:]
+        self.points = _hull_points(a, "points", 3, 1.0)
+        self.max_iters = int(max_iters)
+
+    def _clamp(self, q):
+        hull = Polytope(self.points.astype(q.dtype))
+
+        def clamp_vec(v):
+            return _vec_to_quat_onto_ball(project_convex(v, hull, max_iters=self.max_iters))
+
+        return _closer_of_antipodes(q, clamp_vec)
+
+
+_SPACE_BOUND = {"qvec": 1.0, "expmap": PI, "mrp": 1.0}
+
+
+class SwingHull(_SwingTwistBase):
+    """Swing-twist limit whose swing lies in the convex hull of given swings (2D), twist in an
+    interval: :class:`SwingTwist` with the ellipse replaced by a polygon.
+
+    Args:
+        twist: ``(lo, hi)`` radians, as in :class:`SwingTwist`.
+        points: ``(n, 4)`` unit quaternions (their swing parts in the limit frame are taken, so
+            measured poses can be passed directly) or ``(n, 2)`` swing coordinates in ``space``
+            (the swing's two components perpendicular to the twist axis, in the order of
+            :class:`SwingTwist`'s swing axes; qvec: norm <= 1, expmap: <= π, mrp: <= 1).
+        twist_axis, space, order, frame: as in :class:`SwingTwist` (static / constant).
+        max_iters: GJK cap (static).
+    """
+
+    points: Float[Array, "n 2"]
+    max_iters: int = eqx.field(static=True)
+
+    def __init__(self, twist, points, *, twist_axis="x", space="qvec", order="swing_twist", frame=None,
+                 max_iters: int = 64):
+        axis = _axis_index(twist_axis)
+        _check_space_order(space, order)
+        self.twist = _twist_param(twist)
+        self.frame = _check_unit_frame(frame)
+        self.twist_axis, self.space, self.order = twist_axis.lower(), space, order
+        a = _as_array(points, "points")
+        if a.ndim == 2 and a.shape[1] == 4:
+            qp = quat_canonical(quat_normalize(a))
+            if self.frame is not None:
+                qp = quat_canonical(quat_mul(quat_conj(self.frame.astype(qp.dtype)), qp))
+            s, _ = _decompose(qp, axis, order == "swing_twist")
+            a = _swing_to_space(quat_canonical(s), ((axis + 1) % 3, (axis + 2) % 3), space)
+        self.points = _hull_points(a, "points", 2, _SPACE_BOUND[space])
+        self.max_iters = int(max_iters)
+
+    def _project_swing(self, u):
+        return project_convex(u, Polytope(self.points.astype(u.dtype)), max_iters=self.max_iters)

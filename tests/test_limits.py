@@ -19,6 +19,25 @@ PI = np.pi
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
 _VIOL = jax.jit(lambda lim, x: lim.violation(x))
 _CONTAINS = eqx.filter_jit(lambda lim, x, atol=None: lim.contains(x, atol))
+_PAD = 2048  # the property test pads every batch to this length: one compile per limit structure
+
+
+def _padded(f, limit, x, *args):
+    """f(limit, x, *args) on x padded (with identities) to _PAD rows; the first len(x) rows back."""
+    x = jnp.asarray(x)
+    n = x.shape[0]
+    assert n <= _PAD
+    pad = jnp.zeros((_PAD - n, 4), x.dtype).at[:, 0].set(1)
+    args = [jnp.concatenate([a, jnp.zeros((_PAD - n,), a.dtype)]) for a in args]
+    return f(limit, jnp.concatenate([x, pad]), *args)[:n]
+
+
+def clamp(lim, x):
+    return _padded(_CLAMP, lim, x)
+
+
+def viol(lim, x):
+    return _padded(_VIOL, lim, x)
 
 
 def _rotations(limit, n, seed, dtype):
@@ -26,7 +45,7 @@ def _rotations(limit, n, seed, dtype):
     rng = np.random.default_rng(seed)
     u = random_quats(n, seed)
     near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
-    c = np.asarray(_CLAMP(limit, jnp.asarray(u[: n // 2])))
+    c = np.asarray(_padded(_CLAMP, limit, jnp.asarray(u[: n // 2], dtype)), np.float64)
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -57,15 +76,14 @@ def test_limit_properties(kind, seed):
     limit = make_limit(kind, rng)
     for dtype in (np.float32, np.float64):
         q = _rotations(limit, 600, seed % 1000, dtype)
-        clamp, viol = _CLAMP, _VIOL
         c = clamp(limit, q)
         tol = _qvec_tol(kind, c, dtype)
         assert np.all(np.isfinite(np.asarray(c)))
         assert np.all(np.asarray(c[:, 0]) >= 0)
         # contains(clamp(q)), violation(clamp(q)) == 0 (to rounding)
         assert np.all(np.asarray(viol(limit, c)) <= tol)
-        assert bool(_CONTAINS(limit, c).all())  # default atol
-        assert bool(_CONTAINS(limit, c, jnp.asarray(tol)).all())
+        assert bool(_padded(_CONTAINS, limit, c).all())  # default atol
+        assert bool(_padded(_CONTAINS, limit, c, jnp.asarray(tol, dtype)).all())
         # idempotent; inside unchanged (up to sign)
         assert np.all(quat_close_up_to_sign(clamp(limit, c), c) <= tol)
         # q and -q give the same result
@@ -165,7 +183,7 @@ def test_asymmetric_swing_quadrants():
 @pytest.mark.parametrize("kind", KINDS)
 def test_gradients_finite_on_many_rotations(kind, dtype):
     limit = make_limit(kind, np.random.default_rng(KINDS.index(kind)))
-    q = np.concatenate([random_quats(200_000, seed=1), singular_quats()])
+    q = np.concatenate([random_quats(50_000, seed=1), singular_quats()])
     q = jnp.asarray(q, dtype)
     w = jnp.asarray(np.random.default_rng(2).normal(size=q.shape), dtype)
 

@@ -1,0 +1,433 @@
+"""Closest point of a convex set given by its support mapping, by GJK, with implicit gradients.
+
+A convex shape C ⊂ R^d (d = 2 or 3) is given by its support mapping s(u) ∈ argmax_{x∈C} u·x.
+:func:`project_convex` finds the point of C closest to a query p by the Gilbert–Johnson–Keerthi
+iteration on the set C − p: keep a simplex W of at most d + 1 support points; v = the point of
+conv(W) − p closest to the origin; add w = s(−v); stop when the duality gap
+
+    g = v·v − v·(w − p)            (>= |v|·(|v| − dist), so |v| − dist <= g / |v|)
+
+is at the rounding level (``g <= 16·eps·|v|·S``, S the magnitude of the points involved) or no
+progress is made, or at ``max_iters``. A while loop with a fixed cap: nothing spins on NaN.
+
+Sub-distance step (closest point of a simplex to the origin): every non-empty subset of the
+simplex's slots (7 in 2D, 15 in 3D) is solved in closed form by signed volumes — barycentric
+coordinates as ratios of signed areas / volumes (cross and triple products, no Gram matrix, so
+thin and needle-like faces lose no accuracy to cancellation) — and the closest of the subsets
+whose coordinates are all >= 0 (and whose volume is not zero to rounding) is taken. The closest
+point of conv(W) lies in the relative interior of one face, whose affine projection is then
+valid, and every valid candidate is a point of conv(W); so the minimum is the answer, with no
+Johnson sign conditions to get wrong on degenerate simplices. Singletons are always valid.
+
+Gradients (nothing is differentiated through the loop):
+
+- ``polytope`` shapes (hulls of points, and their Minkowski sums / affine images): the closest
+  point is the affine projection of p onto the active face (vertex, edge, face: the chosen
+  subset), whose points are s(u_i) for the stored directions u_i. Recomputing that one subset's
+  signed-volume formula with the live p and shape numbers gives the exact derivative w.r.t. the
+  point and the vertices (piecewise; at feature switches one side's).
+- ``smooth`` shapes (ellipsoids and their sums / affine images): c = s(p − c) at the solution;
+  implicitly (I + J_s) dc = J_s dp + ∂s/∂θ dθ with J_s = ∂s/∂u at u = p − c.
+- Inside (|v| at the rounding level): c = p, Jacobian I w.r.t. p, 0 w.r.t. the shape.
+
+A shape mixing both (a polytope plus an ellipsoid) uses the smooth rule, exact where its
+closest point lies on a curved part, not on a flat face.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._quaternion import _as_float, _eps
+
+__all__ = [
+    "ConvexShape",
+    "Polytope",
+    "EllipsoidShape",
+    "MinkowskiSum",
+    "AffineShape",
+    "GJKInfo",
+    "project_convex",
+]
+
+DEFAULT_MAX_ITERS = 64
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+class ConvexShape(eqx.Module):
+    """A compact convex set in R^d (d = 2 or 3) given by its support mapping.
+
+    Subclasses implement ``support(u) -> (d,)``: a point of the set maximizing ``u·x`` for one
+    direction ``u (d,)`` (any nonzero scale; for ``u = 0`` any point of the set), ``dim`` and
+    ``smooth`` (True when ``support`` is differentiable in ``u`` away from 0, i.e. the set is
+    strictly convex: selects the gradient rule, see the module docstring). Shapes are pytrees:
+    their numbers are arrays and differentiable.
+    """
+
+    def support(self, u: Array) -> Array:
+        raise NotImplementedError
+
+    @property
+    def dim(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def smooth(self) -> bool:
+        raise NotImplementedError
+
+    def __add__(self, other: ConvexShape) -> MinkowskiSum:
+        return MinkowskiSum(self, other)
+
+
+def _check_dim(d: int, what: str) -> None:
+    if d not in (2, 3):
+        raise ValueError(f"{what} must have shape (..., 2) or (..., 3), got trailing size {d}")
+
+
+class Polytope(ConvexShape):
+    """Convex hull of ``vertices (n, d)``, n >= 1 (any points: interior ones are harmless).
+
+    ``support(u)``: the vertex with the largest ``u·x`` (first on ties). Degenerate hulls (all
+    points equal, collinear, coplanar) are allowed.
+    """
+
+    vertices: Float[Array, "n d"]
+
+    def __init__(self, vertices: ArrayLike):
+        v = _as_float(vertices)
+        if v.ndim != 2 or v.shape[0] < 1:
+            raise ValueError(f"vertices must have shape (n, 2) or (n, 3) with n >= 1, got {v.shape}")
+        _check_dim(v.shape[1], "vertices")
+        self.vertices = v
+
+    def support(self, u):
+        return self.vertices[jnp.argmax(self.vertices @ u)]
+
+    @property
+    def dim(self):
+        return self.vertices.shape[-1]
+
+    @property
+    def smooth(self):
+        return False
+
+
+class EllipsoidShape(ConvexShape):
+    """Solid axis-aligned ellipsoid (ellipse in 2D) ``Σ ((x_i − centre_i)/r_i)² <= 1``.
+
+    ``support(u) = centre + r² ∘ u / |r ∘ u|``; ``u = 0`` gives the centre. Rotate or shear it
+    with :class:`AffineShape`.
+    """
+
+    radii: Float[Array, " d"]
+    centre: Float[Array, " d"]
+
+    def __init__(self, radii: ArrayLike, centre: ArrayLike | None = None):
+        r = _as_float(radii)
+        if r.ndim != 1:
+            raise ValueError(f"radii must have shape (2,) or (3,), got {r.shape}")
+        _check_dim(r.shape[0], "radii")
+        self.radii = r
+        self.centre = jnp.zeros_like(r) if centre is None else jnp.broadcast_to(_as_float(centre), r.shape)
+
+    def support(self, u):
+        ru = self.radii * u
+        n2 = jnp.sum(ru * ru)
+        pos = n2 > 0
+        scale = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, n2, 1)), 0)
+        return self.centre + self.radii * ru * scale
+
+    @property
+    def dim(self):
+        return self.radii.shape[-1]
+
+    @property
+    def smooth(self):
+        return True
+
+
+class MinkowskiSum(ConvexShape):
+    """``{a + b : a ∈ A, b ∈ B}``; support is the sum of the supports (``A + B`` also works)."""
+
+    a: ConvexShape
+    b: ConvexShape
+
+    def __init__(self, a: ConvexShape, b: ConvexShape):
+        if a.dim != b.dim:
+            raise ValueError(f"MinkowskiSum of shapes of different dimension: {a.dim} and {b.dim}")
+        self.a, self.b = a, b
+
+    def support(self, u):
+        return self.a.support(u) + self.b.support(u)
+
+    @property
+    def dim(self):
+        return self.a.dim
+
+    @property
+    def smooth(self):
+        return self.a.smooth or self.b.smooth
+
+
+class AffineShape(ConvexShape):
+    """``{M x + offset : x ∈ shape}`` for a ``matrix (d, d)`` (scale, rotation, shear).
+
+    ``support(u) = M s(Mᵀ u) + offset``. A singular M flattens the shape (still convex).
+    """
+
+    shape: ConvexShape
+    matrix: Float[Array, "d d"]
+    offset: Float[Array, " d"]
+
+    def __init__(self, shape: ConvexShape, matrix: ArrayLike | None = None, offset: ArrayLike | None = None):
+        d = shape.dim
+        m = jnp.eye(d) if matrix is None else _as_float(matrix)
+        if m.shape != (d, d):
+            raise ValueError(f"matrix must have shape ({d}, {d}), got {m.shape}")
+        o = jnp.zeros(d) if offset is None else _as_float(offset)
+        if o.shape != (d,):
+            raise ValueError(f"offset must have shape ({d},), got {o.shape}")
+        self.shape, self.matrix, self.offset = shape, m, o
+
+    def support(self, u):
+        return self.matrix @ self.shape.support(self.matrix.T @ u) + self.offset
+
+    @property
+    def dim(self):
+        return self.shape.dim
+
+    @property
+    def smooth(self):
+        return self.shape.smooth
+
+
+# ----------------------------------------------------------------------------- sub-distance
+
+
+def _subsets(k: int) -> list[tuple[int, ...]]:
+    """Non-empty subsets of k slots, by size (ties in the argmin prefer the smaller face)."""
+    return [s for m in range(1, k + 1) for s in itertools.combinations(range(k), m)]
+
+
+def _cross2(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, Array, Array]:
+    """Barycentric coordinates (over the subset), closest point to 0 of the subset's affine hull,
+    and whether the subset's volume is resolvable. ``y (k, d)`` simplex points minus the query."""
+    pts = [y[i] for i in idx]
+    m, d = len(pts), y.shape[-1]
+    one = jnp.ones((), y.dtype)
+    if m == 1:
+        return one[None], pts[0], jnp.array(True)
+    y0 = pts[0]
+    es = [p - y0 for p in pts[1:]]
+    if m == 2:
+        ee = jnp.dot(es[0], es[0])
+        ok = ee > eps**2 * (jnp.dot(pts[0], pts[0]) + jnp.dot(pts[1], pts[1]))
+        den = jnp.where(ok, ee, 1)
+        lam = jnp.stack([jnp.dot(pts[1], es[0]), -jnp.dot(y0, es[0])]) / den
+    elif m == 3 and d == 3:
+        n = jnp.cross(es[0], es[1])
+        nn = jnp.dot(n, n)
+        ok = nn > eps**2 * jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1])
+        den = jnp.where(ok, nn, 1)
+        a, b, c = pts
+        lam = jnp.stack([jnp.dot(n, jnp.cross(b, c)), jnp.dot(n, jnp.cross(c, a)), jnp.dot(n, jnp.cross(a, b))]) / den
+    elif m == 3:  # d == 2: a full-dimensional triangle
+        det = _cross2(es[0], es[1])
+        ok = jnp.abs(det) > eps * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
+        den = jnp.where(ok, det, 1)
+        a, b, c = pts
+        lam = jnp.stack([_cross2(b, c), _cross2(c, a), _cross2(a, b)]) / den
+    else:  # m == 4, d == 3: a tetrahedron
+        e1, e2, e3 = es
+        vol = jnp.dot(e1, jnp.cross(e2, e3))
+        scale = jnp.sqrt(jnp.dot(e1, e1) * jnp.dot(e2, e2) * jnp.dot(e3, e3))
+        ok = jnp.abs(vol) > eps * scale
+        den = jnp.where(ok, vol, 1)
+        a, b, c, e = pts
+        lam = jnp.stack([
+            jnp.dot(b, jnp.cross(c, e)),
+            -jnp.dot(a, jnp.cross(e2, e3)),
+            -jnp.dot(e1, jnp.cross(a, e3)),
+            -jnp.dot(e1, jnp.cross(e2, a)),
+        ]) / den
+    x = sum(lam[i] * pts[i] for i in range(m))
+    return lam, x, ok
+
+
+def _all_subsets(y: Array) -> tuple[Array, Array, Array]:
+    """For every subset: coordinates scattered to the k slots ``(n_sub, k)``, point ``(n_sub, d)``,
+    resolvable ``(n_sub,)``."""
+    k = y.shape[0]
+    eps = _eps(y.dtype)
+    lams, xs, oks = [], [], []
+    for idx in _subsets(k):
+        lam, x, ok = _subset_closest(y, idx, eps)
+        full = jnp.zeros((k,), y.dtype).at[np.array(idx)].set(lam)
+        lams.append(full)
+        xs.append(x)
+        oks.append(ok & jnp.all(lam >= 0))
+    return jnp.stack(lams), jnp.stack(xs), jnp.stack(oks)
+
+
+_SUBSET_MASKS = {k: np.array([[i in s for i in range(k)] for s in _subsets(k)]) for k in (3, 4)}
+
+
+def _sub_distance(y: Array, active: Array) -> tuple[Array, Array, Array]:
+    """Closest point of conv(y[active]) to the origin: (subset index, coordinates (k,), point)."""
+    masks = jnp.asarray(_SUBSET_MASKS[y.shape[0]])
+    lams, xs, oks = _all_subsets(y)
+    usable = oks & jnp.all(active[None, :] | ~masks, axis=1)
+    d2 = jnp.where(usable, jnp.sum(xs * xs, -1), jnp.inf)
+    sel = jnp.argmin(d2)
+    return sel, lams[sel], xs[sel]
+
+
+# ----------------------------------------------------------------------------- GJK loop
+
+
+class GJKInfo(NamedTuple):
+    """Diagnostics of :func:`project_convex`, shaped like the query's batch.
+
+    ``iterations``: support evaluations after the first; ``converged``: stopped by the gap /
+    no-progress test (False: reached ``max_iters``); ``distance``: |p − c| (0 inside).
+    """
+
+    iterations: Int[Array, "*batch"]
+    converged: Bool[Array, "*batch"]
+    distance: Float[Array, "*batch"]
+
+
+def _gjk(p: Array, shape: ConvexShape, max_iters: int):
+    """GJK on C − p. Returns (directions (k, d), selected subset, inside, iterations, converged)."""
+    d = p.shape[-1]
+    k = d + 1
+    dtype = p.dtype
+    tol = 16 * _eps(dtype)
+    u0 = jnp.zeros((d,), dtype).at[0].set(1)
+    w0 = shape.support(u0)
+    dirs = jnp.zeros((k, d), dtype).at[0].set(u0)
+    pts = jnp.zeros((k, d), dtype).at[0].set(w0)
+    active = jnp.zeros((k,), bool).at[0].set(True)
+    v = w0 - p
+    # state: dirs, pts, active, sel, v, it, done, inside
+    init = (dirs, pts, active, jnp.array(0), v, jnp.array(0), jnp.array(False), jnp.array(False))
+
+    def cond(st):
+        return (~st[6]) & (st[5] < max_iters)
+
+    def body(st):
+        dirs, pts, active, sel, v, it, _, _ = st
+        u = -v
+        w = shape.support(u)
+        y = w - p
+        vv = jnp.dot(v, v)
+        size = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(p)), jnp.max(jnp.abs(w))), jnp.max(jnp.abs(v + p)))
+        scale = jnp.maximum(size, jnp.sqrt(vv))
+        nv = jnp.sqrt(vv)
+        inside = nv <= tol * scale
+        gap = vv - jnp.dot(v, y)
+        finite = jnp.isfinite(gap)
+        stop = inside | (gap <= tol * nv * scale) | ~finite
+        slot = jnp.argmin(active.astype(jnp.int32))  # a free slot exists unless the simplex is full (then inside)
+        n_dirs = dirs.at[slot].set(u)
+        n_pts = pts.at[slot].set(w)
+        n_active = active.at[slot].set(True)
+        n_sel, lam, x = _sub_distance(n_pts - p, n_active)
+        progress = jnp.dot(x, x) < vv
+        done = stop | ~progress
+        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        masks = jnp.asarray(_SUBSET_MASKS[k])
+        return (
+            keep(n_dirs, dirs), keep(n_pts, pts), keep(masks[n_sel] & n_active, active), keep(n_sel, sel),
+            keep(x, v), it + (~stop).astype(it.dtype), done, inside,
+        )
+
+    dirs, _, _, sel, v, it, done, inside = jax.lax.while_loop(cond, body, init)
+    return dirs, sel, inside, it, done, v
+
+
+def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
+    """One query ``p (d,)``: (closest point, iterations, converged, distance)."""
+    shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
+    p_sg = jax.lax.stop_gradient(p)
+    dirs, sel, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
+    c_val = p_sg + v
+    if shape.smooth:
+        # c = s(p − c). GJK converges only linearly on curved sets; finish with Newton steps on
+        # c − s(p − c) = 0 (J_s u = 0, as s is scale-invariant):  c⁺ = (I + J)⁻¹ (J c + s(u)),
+        # u = p − c, kept only where it lowers the residual. The last step is live: with J frozen
+        # its derivative is the implicit one, (I + J)⁻¹ (J dp + ∂s/∂θ dθ).
+        eye = jnp.eye(p.shape[-1], dtype=p.dtype)
+
+        def newton(cc, sh, pp):
+            u = pp - cc
+            u_safe = jnp.where(inside, jnp.ones_like(u), u)
+            jac = jax.lax.stop_gradient(jax.jacfwd(shape_sg.support)(jax.lax.stop_gradient(u_safe)))
+            return jnp.linalg.solve(eye + jac, jac @ pp + sh.support(jax.lax.stop_gradient(u_safe)))
+
+        def resid(cc):
+            return jnp.sum((cc - shape_sg.support(p_sg - cc)) ** 2)
+
+        c1 = newton(c_val, shape_sg, p_sg)
+        c1 = jnp.where(resid(c1) < resid(c_val), c1, c_val)
+        c2 = newton(c1, shape, p)
+        c = jnp.where(resid(jax.lax.stop_gradient(c2)) < resid(c1), c2, c1 + (c2 - jax.lax.stop_gradient(c2)))
+        v = jax.lax.stop_gradient(c) - p_sg
+    else:
+        # the active face's points with the live shape and query: exact derivative of the projection
+        pts = jax.vmap(shape.support)(dirs)
+        k = dirs.shape[0]
+        _, xs, _ = _all_subsets(pts - p)
+        x = jnp.sum(jnp.where(jnp.arange(len(_subsets(k)))[:, None] == sel, xs, 0), 0)
+        c = c_val + (p + x - jax.lax.stop_gradient(p + x))
+    c = jnp.where(inside, p, c)
+    dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
+    return c, it, conv, dist
+
+
+def project_convex(
+    point: ArrayLike,
+    shape: ConvexShape,
+    *,
+    max_iters: int = DEFAULT_MAX_ITERS,
+    return_info: bool = False,
+) -> Float[Array, "*batch d"] | tuple[Float[Array, "*batch d"], GJKInfo]:
+    """Closest point of the convex ``shape`` to ``point (..., d)`` (d = ``shape.dim``), by GJK.
+
+    Points inside are returned unchanged. Broadcasts over the point's leading axes (one shape;
+    vmap for a batch of shapes). ``max_iters`` caps the support evaluations (static); polytopes
+    converge in finitely many (measured by ``experiments.bench_convex``), smooth shapes linearly.
+    jit / vmap / grad (forward and reverse) w.r.t. the point and the shape's numbers; see the
+    module docstring for the gradient rules. Non-finite input gives NaN.
+
+    Returns the closest point ``(..., d)``, and with ``return_info=True`` also a :class:`GJKInfo`.
+    """
+    p = _as_float(point)
+    d = shape.dim
+    if p.ndim == 0 or p.shape[-1] != d:
+        raise ValueError(f"point must have shape (..., {d}) to match the shape's dimension, got {p.shape}")
+    leaves = [x for x in jax.tree_util.tree_leaves(shape) if eqx.is_array(x)]
+    dtype = jnp.result_type(p, *leaves)
+    p = p.astype(dtype)
+    shape = jax.tree_util.tree_map(lambda x: x.astype(dtype) if eqx.is_array(x) else x, shape)
+    batch = p.shape[:-1]
+    flat = p.reshape(-1, d)
+    c, it, conv, dist = jax.vmap(lambda x: _closest_one(x, shape, max_iters))(flat)
+    bad = ~jnp.all(jnp.isfinite(flat), -1)
+    c = jnp.where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
+    if not return_info:
+        return c
+    return c, GJKInfo(it.reshape(batch), conv.reshape(batch), jnp.where(bad, jnp.nan, dist).reshape(batch))
