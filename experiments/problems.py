@@ -212,3 +212,95 @@ def make_limit(kind: str, rng: np.random.Generator):
                             space=str(rng.choice(["qvec", "expmap", "mrp"])),
                             order=str(rng.choice(["swing_twist", "twist_swing"])))
     raise ValueError(kind)
+
+
+# ---- convex hulls (GJK) ----
+
+HULL_KINDS = ("well", "flat", "needle", "near_coplanar", "coincident", "collinear", "coplanar")
+
+
+def random_hull(rng: np.random.Generator, dim: int, kind: str, n: int | None = None) -> np.ndarray:
+    """Vertices ``(n, dim)`` of a random hull (n in 4..64), well- or ill-conditioned.
+
+    ``well``: Gaussian cloud, random scale; ``flat``: one axis squeezed by 1e-6 (3D; 2D: 1e-4);
+    ``needle``: all but one axis squeezed by 1e-3; ``near_coplanar``: last axis 1e-9; exactly
+    degenerate: ``coincident`` (all equal), ``collinear``, ``coplanar`` (3D; 2D: collinear).
+    Randomly rotated and shifted.
+    """
+    n = int(rng.integers(4, 65)) if n is None else n
+    x = rng.normal(size=(n, dim)) * 10 ** rng.uniform(-1, 1)
+    if kind == "flat":
+        x[:, -1] *= 1e-6 if dim == 3 else 1e-4
+    elif kind == "needle":
+        x[:, 1:] *= 1e-3
+    elif kind == "near_coplanar":
+        x[:, -1] *= 1e-9
+    elif kind == "coincident":
+        x[:] = x[:1]
+    elif kind == "collinear":
+        x = rng.normal(size=(n, 1)) * rng.normal(size=(1, dim))
+    elif kind == "coplanar":
+        if dim == 3:
+            x[:, -1] = 0
+        else:
+            x = rng.normal(size=(n, 1)) * rng.normal(size=(1, dim))
+    elif kind != "well":
+        raise ValueError(kind)
+    rot, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
+    return x @ rot.T + rng.normal(size=dim)
+
+
+def hull_queries(rng: np.random.Generator, verts: np.ndarray, n_in: int, n_out: int) -> np.ndarray:
+    """Queries: convex combinations (inside or on a degenerate hull), and points outside at
+    distances 1e-6..1e3 times the hull's size in random directions from its centroid."""
+    n, dim = verts.shape
+    w = rng.dirichlet(np.full(n, 0.3), n_in)
+    inside = w @ verts
+    size = max(np.ptp(verts, 0).max(), 1e-3)
+    d = rng.normal(size=(n_out, dim))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    far = verts.mean(0) + d * size * 10 ** rng.uniform(-1, 3, (n_out, 1))
+    return np.concatenate([inside, far])
+
+
+def hull_closest_reference(verts: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Closest point of conv(verts) to p, float64, independent of GJK: non-negative least squares
+    (Lawson–Hanson, ``scipy.optimize.nnls``) over the convex-combination weights, the sum-to-one
+    constraint as a heavily weighted row, then polished by the exact affine projection of p onto
+    the support's affine hull (kept when it lies in the hull, weights >= -1e-9).
+
+    Returns (point, bound): ``bound`` certifies the distance, |p − c| − dist* <= bound, from the
+    duality gap g = max_i (x_i − c)·(p − c) >= |p − c|·(|p − c| − dist*), and dist* >= 0:
+    bound = min(g / |p − c|, |p − c|).
+    """
+    from scipy.optimize import nnls
+
+    x = np.asarray(verts, np.float64)
+    p = np.asarray(p, np.float64)
+    n = len(x)
+    scale = max(np.abs(x - p).max(), 1e-300)
+    xs, ps = (x - p) / scale, np.zeros_like(p)  # shift and scale: the query at the origin
+
+    def bound(c):
+        nc = np.linalg.norm(c)
+        return 0.0 if nc == 0 else min(max(((xs - c) @ (ps - c)).max(), 0.0) / nc, nc) * scale
+
+    best, best_b = None, np.inf
+    for big in (1e4, 1e7):
+        a = np.vstack([xs.T, np.full((1, n), big)])
+        lam, _ = nnls(a, np.append(ps, big), maxiter=50 * n)
+        cands = [lam @ xs / lam.sum()]
+        for thresh in (1e-12, 1e-9, 1e-6, 1e-3):
+            support = np.flatnonzero(lam > thresh * lam.max())
+            x0 = xs[support[0]]
+            e = xs[support[1:]] - x0
+            c = x0 + np.linalg.lstsq(e.T, ps - x0, rcond=None)[0] @ e if len(e) else x0
+            m = np.vstack([xs[support].T, np.ones(len(support))])
+            wts = np.linalg.lstsq(m, np.append(c, 1.0), rcond=None)[0]
+            if wts.min() >= -1e-9:
+                cands.append(c)
+        for c in cands:
+            b = bound(c)
+            if b < best_b:
+                best, best_b = c, b
+    return p + scale * best, best_b

@@ -232,11 +232,14 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         return one[None], pts[0], jnp.array(True)
     y0 = pts[0]
     es = [p - y0 for p in pts[1:]]
+    facet_normal = None
     if m == 2:
         ee = jnp.dot(es[0], es[0])
         ok = ee > eps**2 * (jnp.dot(pts[0], pts[0]) + jnp.dot(pts[1], pts[1]))
         den = jnp.where(ok, ee, 1)
         lam = jnp.stack([jnp.dot(pts[1], es[0]), -jnp.dot(y0, es[0])]) / den
+        if d == 2:
+            facet_normal = jnp.stack([-es[0][1], es[0][0]]), den
     elif m == 3 and d == 3:
         n = jnp.cross(es[0], es[1])
         nn = jnp.dot(n, n)
@@ -244,6 +247,7 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         den = jnp.where(ok, nn, 1)
         a, b, c = pts
         lam = jnp.stack([jnp.dot(n, jnp.cross(b, c)), jnp.dot(n, jnp.cross(c, a)), jnp.dot(n, jnp.cross(a, b))]) / den
+        facet_normal = n, den
     elif m == 3:  # d == 2: a full-dimensional triangle
         det = _cross2(es[0], es[1])
         ok = jnp.abs(det) > eps * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
@@ -263,7 +267,14 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
             -jnp.dot(e1, jnp.cross(a, e3)),
             -jnp.dot(e1, jnp.cross(e2, a)),
         ]) / den
-    x = sum(lam[i] * pts[i] for i in range(m))
+    if facet_normal is not None:
+        # a facet (edge in 2D, triangle in 3D): x = n (n·y0)/|n|² along the accurately computed
+        # normal. Σ λ_i y_i has the same value but an absolute error eps·|y|, which swamps the
+        # direction of a small x and leaves GJK stuck on a wrong, nearly parallel facet.
+        n, nn = facet_normal
+        x = n * (jnp.dot(n, y0) / nn)
+    else:
+        x = sum(lam[i] * pts[i] for i in range(m))
     return lam, x, ok
 
 

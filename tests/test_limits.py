@@ -96,7 +96,7 @@ def test_limit_properties(kind, seed):
         assert np.all(v[moved] > 0)
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", [k for k in KINDS if "hull" not in k])  # a polytope cannot hold the ball
 def test_wide_limits_change_nothing(kind, dtype):
     wide = {
         "hinge": None,
