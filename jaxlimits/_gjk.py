@@ -12,8 +12,9 @@ progress is made, or at ``max_iters``. A while loop with a fixed cap: nothing sp
 
 Sub-distance step (closest point of a simplex to the origin): every non-empty subset of the
 simplex's slots (7 in 2D, 15 in 3D) is solved in closed form by signed volumes — barycentric
-coordinates as ratios of signed areas / volumes (cross and triple products, no Gram matrix, so
-thin and needle-like faces lose no accuracy to cancellation) — and the closest of the subsets
+coordinates as ratios of signed areas / volumes, each a cross / triple product of edge vectors
+(differences first, no Gram matrix, so thin and needle-like simplices keep their relative
+accuracy), a facet's point along its normal — and the closest of the subsets
 whose coordinates are all >= 0 (and whose volume is not zero to rounding) is taken. The closest
 point of conv(W) lies in the relative interior of one face, whose affine projection is then
 valid, and every valid candidate is a point of conv(W); so the minimum is the answer, with no
@@ -246,14 +247,15 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         ok = nn > eps**2 * jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1])
         den = jnp.where(ok, nn, 1)
         a, b, c = pts
-        lam = jnp.stack([jnp.dot(n, jnp.cross(b, c)), jnp.dot(n, jnp.cross(c, a)), jnp.dot(n, jnp.cross(a, b))]) / den
+        lam = jnp.stack([jnp.dot(n, jnp.cross(b, c - b)), jnp.dot(n, jnp.cross(c, a - c)),
+                         jnp.dot(n, jnp.cross(a, b - a))]) / den
         facet_normal = n, den
     elif m == 3:  # d == 2: a full-dimensional triangle
         det = _cross2(es[0], es[1])
         ok = jnp.abs(det) > eps * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
         den = jnp.where(ok, det, 1)
         a, b, c = pts
-        lam = jnp.stack([_cross2(b, c), _cross2(c, a), _cross2(a, b)]) / den
+        lam = jnp.stack([_cross2(b, c - b), _cross2(c, a - c), _cross2(a, b - a)]) / den
     else:  # m == 4, d == 3: a tetrahedron
         e1, e2, e3 = es
         vol = jnp.dot(e1, jnp.cross(e2, e3))
@@ -262,12 +264,16 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         den = jnp.where(ok, vol, 1)
         a, b, c, e = pts
         lam = jnp.stack([
-            jnp.dot(b, jnp.cross(c, e)),
+            jnp.dot(b, jnp.cross(c - b, e - b)),
             -jnp.dot(a, jnp.cross(e2, e3)),
-            -jnp.dot(e1, jnp.cross(a, e3)),
-            -jnp.dot(e1, jnp.cross(e2, a)),
+            -jnp.dot(a, jnp.cross(e3, e1)),
+            -jnp.dot(a, jnp.cross(e1, e2)),
         ]) / den
-    if facet_normal is not None:
+    if m == d + 1:
+        # full-dimensional: the affine hull is the whole space, the origin projects to itself
+        # (Σ λ_i y_i would carry the coordinates' rounding times |y|)
+        x = jnp.zeros_like(y0)
+    elif facet_normal is not None:
         # a facet (edge in 2D, triangle in 3D): x = n (n·y0)/|n|² along the accurately computed
         # normal. Σ λ_i y_i has the same value but an absolute error eps·|y|, which swamps the
         # direction of a small x and leaves GJK stuck on a wrong, nearly parallel facet.
@@ -313,12 +319,15 @@ class GJKInfo(NamedTuple):
     """Diagnostics of :func:`project_convex`, shaped like the query's batch.
 
     ``iterations``: support evaluations after the first; ``converged``: stopped by the gap /
-    no-progress test (False: reached ``max_iters``); ``distance``: |p − c| (0 inside).
+    no-progress test (False: reached ``max_iters``); ``distance``: |p − c| (0 inside);
+    ``support_size``: points of the final simplex that carry c (1 vertex, 2 edge, 3 face; d + 1
+    when the query is inside).
     """
 
     iterations: Int[Array, "*batch"]
     converged: Bool[Array, "*batch"]
     distance: Float[Array, "*batch"]
+    support_size: Int[Array, "*batch"]
 
 
 def _gjk(p: Array, shape: ConvexShape, max_iters: int):
@@ -333,45 +342,47 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     pts = jnp.zeros((k, d), dtype).at[0].set(w0)
     active = jnp.zeros((k,), bool).at[0].set(True)
     v = w0 - p
-    # state: dirs, pts, active, sel, v, it, done, inside
-    init = (dirs, pts, active, jnp.array(0), v, jnp.array(0), jnp.array(False), jnp.array(False))
+    lam0 = jnp.zeros((k,), dtype).at[0].set(1)
+    # state: dirs, pts, active, sel, lam, v, it, done, inside
+    init = (dirs, pts, active, jnp.array(0), lam0, v, jnp.array(0), jnp.array(False), jnp.array(False))
 
     def cond(st):
-        return (~st[6]) & (st[5] < max_iters)
+        return (~st[7]) & (st[6] < max_iters)
 
     def body(st):
-        dirs, pts, active, sel, v, it, _, _ = st
+        dirs, pts, active, sel, lam, v, it, _, _ = st
         u = -v
         w = shape.support(u)
-        y = w - p
+        x = lam @ pts  # the current closest point in the shape's coordinates
         vv = jnp.dot(v, v)
-        size = jnp.maximum(jnp.maximum(jnp.max(jnp.abs(p)), jnp.max(jnp.abs(w))), jnp.max(jnp.abs(v + p)))
-        scale = jnp.maximum(size, jnp.sqrt(vv))
         nv = jnp.sqrt(vv)
-        inside = nv <= tol * scale
-        gap = vv - jnp.dot(v, y)
+        size = jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(w)))
+        inside = nv <= tol * jnp.maximum(size, jnp.max(jnp.abs(p)))
+        # duality gap from the shape-side difference x − w (its rounding is eps·|shape|, not
+        # eps·|p|: far queries keep their resolution)
+        gap = jnp.dot(v, x - w)
         finite = jnp.isfinite(gap)
-        stop = inside | (gap <= tol * nv * scale) | ~finite
+        stop = inside | (gap <= tol * nv * size) | ~finite
         slot = jnp.argmin(active.astype(jnp.int32))  # a free slot exists unless the simplex is full (then inside)
         n_dirs = dirs.at[slot].set(u)
         n_pts = pts.at[slot].set(w)
         n_active = active.at[slot].set(True)
-        n_sel, lam, x = _sub_distance(n_pts - p, n_active)
-        progress = jnp.dot(x, x) < vv
+        n_sel, n_lam, n_v = _sub_distance(n_pts - p, n_active)
+        progress = jnp.dot(n_v, n_v) < vv
         done = stop | ~progress
         keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
         masks = jnp.asarray(_SUBSET_MASKS[k])
         return (
             keep(n_dirs, dirs), keep(n_pts, pts), keep(masks[n_sel] & n_active, active), keep(n_sel, sel),
-            keep(x, v), it + (~stop).astype(it.dtype), done, inside,
+            keep(n_lam, lam), keep(n_v, v), it + (~stop).astype(it.dtype), done, inside,
         )
 
-    dirs, _, _, sel, v, it, done, inside = jax.lax.while_loop(cond, body, init)
+    dirs, _, _, sel, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
     return dirs, sel, inside, it, done, v
 
 
 def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
-    """One query ``p (d,)``: (closest point, iterations, converged, distance)."""
+    """One query ``p (d,)``: (closest point, iterations, converged, distance, support size)."""
     shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
     p_sg = jax.lax.stop_gradient(p)
     dirs, sel, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
@@ -406,7 +417,8 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
         c = c_val + (p + x - jax.lax.stop_gradient(p + x))
     c = jnp.where(inside, p, c)
     dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
-    return c, it, conv, dist
+    size = jnp.where(inside, p.shape[-1] + 1, jnp.asarray(_SUBSET_MASKS[dirs.shape[0]].sum(1))[sel])
+    return c, it, conv, dist, size
 
 
 def project_convex(
@@ -436,9 +448,10 @@ def project_convex(
     shape = jax.tree_util.tree_map(lambda x: x.astype(dtype) if eqx.is_array(x) else x, shape)
     batch = p.shape[:-1]
     flat = p.reshape(-1, d)
-    c, it, conv, dist = jax.vmap(lambda x: _closest_one(x, shape, max_iters))(flat)
+    c, it, conv, dist, size = jax.vmap(lambda x: _closest_one(x, shape, max_iters))(flat)
     bad = ~jnp.all(jnp.isfinite(flat), -1)
     c = jnp.where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
     if not return_info:
         return c
-    return c, GJKInfo(it.reshape(batch), conv.reshape(batch), jnp.where(bad, jnp.nan, dist).reshape(batch))
+    return c, GJKInfo(it.reshape(batch), conv.reshape(batch), jnp.where(bad, jnp.nan, dist).reshape(batch),
+                      size.reshape(batch))
