@@ -118,29 +118,32 @@ def accuracy(n_hulls: int, dim: int, seed: int = 0):
     return rows, it
 
 
-def ellipsoid_check(n: int, seed: int = 1):
-    """EllipsoidShape through GJK (+ Newton finish) vs project_ellipsoid / project_ellipse."""
+def ellipsoid_check(n: int, n_shapes: int, seed: int = 1):
+    """EllipsoidShape through GJK (+ Newton finish) vs project_ellipsoid / project_ellipse:
+    values on n points per shape, Jacobians w.r.t. the point on 200."""
     rng = np.random.default_rng(seed)
     rows = []
     for dim in (2, 3):
+        ref_fn = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
+
+        @jax.jit
+        def both(p, r):
+            c, info = jl.project_convex(p, jl.EllipsoidShape(r), max_iters=256, return_info=True)
+            ja = jax.vmap(jax.jacrev(lambda x: jl.project_convex(x, jl.EllipsoidShape(r), max_iters=256)))(p[:200])
+            jb = jax.vmap(jax.jacrev(lambda x: ref_fn(x, r)))(p[:200])
+            return c, ref_fn(p, r), info.iterations, ja, jb
+
         for dtype in (np.float32, np.float64):
             errs, jerrs, its = [], [], []
-            for _ in range(8):
+            for _ in range(n_shapes):
                 r = rng.uniform(0.2, 1.0, dim)
                 p = rng.normal(size=(n, dim)) * rng.uniform(0.3, 5, (n, 1))
-                pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
-                shape = jl.EllipsoidShape(rj)
-                c, info = jl.project_convex(pj, shape, max_iters=256, return_info=True)
-                ref = (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(pj, rj)
+                c, ref, it, ja, jb = both(jnp.asarray(p, dtype), jnp.asarray(r, dtype))
                 errs.append(float(jnp.abs(c - ref).max()))
-                its.append(np.asarray(info.iterations))
-                f = lambda x: jl.project_convex(x, shape, max_iters=256)  # noqa: E731
-                g = lambda x: (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(x, rj)  # noqa: E731
-                ja = jax.vmap(jax.jacrev(f))(pj[:200])
-                jb = jax.vmap(jax.jacrev(g))(pj[:200])
                 jerrs.append(float(jnp.abs(ja - jb).max()))
+                its.append(np.asarray(it))
             its = np.concatenate(its)
-            rows.append({"dim": dim, "dtype": np.dtype(dtype).name, "n": 8 * n, "max_point_err": max(errs),
+            rows.append({"dim": dim, "dtype": np.dtype(dtype).name, "n": n_shapes * n, "max_point_err": max(errs),
                          "max_jacobian_err": max(jerrs), "iters_mean": float(its.mean()), "iters_max": int(its.max())})
     return rows
 
@@ -174,14 +177,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    n_hulls = 70 if args.quick else 10_000
+    n_hulls = 14 if args.quick else 10_000
     acc, its = [], {}
     for dim in (3, 2):
         rows, it = accuracy(n_hulls, dim)
         acc += rows
         its[dim] = it
-    ell = ellipsoid_check(200 if args.quick else 5000)
-    thr = throughput(2000 if args.quick else 100_000)
+    ell = ellipsoid_check(200 if args.quick else 5000, 1 if args.quick else 8)
+    thr = throughput(500 if args.quick else 100_000)
 
     print(f"\nGJK vs NNLS reference, {n_hulls} hulls per dim, 9 queries each (errors / scale)")
     print(f"{'dim':>3} {'dtype':>7} {'hulls':>13} {'queries':>7} {'n':>6} {'dist err':>9} {'point err':>9} "

@@ -31,8 +31,10 @@ Gradients (nothing is differentiated through the loop):
   implicitly (I + J_s) dc = J_s dp + ∂s/∂θ dθ with J_s = ∂s/∂u at u = p − c.
 - Inside (|v| at the rounding level): c = p, Jacobian I w.r.t. p, 0 w.r.t. the shape.
 
-A shape mixing both (a polytope plus an ellipsoid) uses the smooth rule, exact where its
-closest point lies on a curved part, not on a flat face.
+A shape mixing both (a polytope plus an ellipsoid, a rounded box) gets GJK's value (linear
+convergence on the curved parts: raise ``max_iters``) and the polytope rule, which there gives
+the derivative of the projection onto the final simplex's face: exact on flat parts, missing the
+curvature term on curved ones.
 """
 
 from __future__ import annotations
@@ -176,7 +178,7 @@ class MinkowskiSum(ConvexShape):
 
     @property
     def smooth(self):
-        return self.a.smooth or self.b.smooth
+        return self.a.smooth and self.b.smooth
 
 
 class AffineShape(ConvexShape):
@@ -292,7 +294,8 @@ def _all_subsets(y: Array) -> tuple[Array, Array, Array]:
     lams, xs, oks = [], [], []
     for idx in _subsets(k):
         lam, x, ok = _subset_closest(y, idx, eps)
-        full = jnp.zeros((k,), y.dtype).at[np.array(idx)].set(lam)
+        zero = jnp.zeros((), y.dtype)
+        full = jnp.stack([lam[idx.index(i)] if i in idx else zero for i in range(k)])  # no scatter: slow on CPU
         lams.append(full)
         xs.append(x)
         oks.append(ok & jnp.all(lam >= 0))

@@ -1,0 +1,307 @@
+"""GJK convex projection: against the NNLS reference, inside / degenerate hulls, gradients vs
+finite differences, the ellipsoid route vs project_ellipsoid, shapes, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import fd_jacobian
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxlimits as jl
+from experiments.problems import HULL_KINDS, hull_closest_reference, hull_queries, random_hull
+
+N_PAD = 64
+
+
+@jax.jit
+def _solve(verts, queries):
+    return jax.vmap(lambda v, q: jl.project_convex(q, jl.Polytope(v), return_info=True))(verts, queries)
+
+
+# jitted once per shape: eager calls would retrace (and recompile) GJK's while loop every time
+_proj = jax.jit(lambda x, v: jl.project_convex(x, jl.Polytope(v)))
+_proj_info = jax.jit(lambda x, v: jl.project_convex(x, jl.Polytope(v), return_info=True))
+
+
+def _problems(n_hulls, dim, seed, dtype):
+    rng = np.random.default_rng(seed)
+    vs, qs, refs, kinds = [], [], [], []
+    for h in range(n_hulls):
+        kind = HULL_KINDS[h % len(HULL_KINDS)]
+        v = random_hull(rng, dim, kind).astype(dtype).astype(np.float64)
+        q = hull_queries(rng, v, 2, 2).astype(dtype).astype(np.float64)
+        r = np.stack([hull_closest_reference(v, x)[0] for x in q])
+        # on the boundary: the closest points of the outside queries (rounded to dtype)
+        on = r[2:].astype(dtype).astype(np.float64)
+        q = np.concatenate([q, on])
+        r = np.concatenate([r, np.stack([hull_closest_reference(v, x)[0] for x in on])])
+        vs.append(np.concatenate([v, np.repeat(v[:1], N_PAD - len(v), 0)]))
+        qs.append(q)
+        refs.append(r)
+        kinds.append(kind)
+    return np.stack(vs), np.stack(qs), np.stack(refs), np.array(kinds)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_matches_reference(dim, dtype):
+    v, q, ref, kinds = _problems(140, dim, 10 + dim, dtype)
+    c, info = _solve(jnp.asarray(v, dtype), jnp.asarray(q, dtype))
+    c = np.asarray(c, np.float64)
+    scale = np.maximum(1.0, np.abs(v[:, None, :, :] - q[:, :, None, :]).max((-1, -2)))
+    d_err = np.abs(np.asarray(info.distance, np.float64) - np.linalg.norm(q - ref, axis=-1)) / scale
+    tol = 1e-5 if dtype == np.float32 else 1e-9
+    assert d_err.max() <= tol, (d_err.max(), kinds[np.unravel_index(d_err.argmax(), d_err.shape)[0]])
+    assert np.isfinite(c).all()
+    # non-degenerate hulls never reach the cap
+    it = np.asarray(info.iterations)
+    nondeg = np.isin(kinds, ["well", "flat", "needle", "near_coplanar"])
+    assert it[nondeg].max() < jl._gjk.DEFAULT_MAX_ITERS
+    assert np.asarray(info.converged).all()
+
+
+def test_inside_returns_point_and_zero_distance(dtype):
+    rng = np.random.default_rng(3)
+    for dim in (2, 3):
+        v = rng.normal(size=(20, dim))
+        q = rng.dirichlet(np.ones(20), 50) @ v
+        c, info = _proj_info(jnp.asarray(q, dtype), jnp.asarray(v, dtype))
+        np.testing.assert_array_equal(np.asarray(c), np.asarray(jnp.asarray(q, dtype)))
+        assert np.all(np.asarray(info.distance) == 0)
+        assert np.all(np.asarray(info.support_size) == dim + 1)
+        # a vertex of the hull is its own closest point
+        c = _proj(jnp.asarray(v, dtype), jnp.asarray(v, dtype))
+        np.testing.assert_allclose(np.asarray(c), v.astype(dtype), atol=1e-12 if dtype == np.float64 else 1e-5)
+
+
+DEGENERATE = {
+    "coincident": lambda rng, d: np.repeat(rng.normal(size=(1, d)), 6, 0),
+    "single": lambda rng, d: rng.normal(size=(1, d)),
+    "collinear": lambda rng, d: rng.normal(size=(7, 1)) * rng.normal(size=(1, d)) + rng.normal(size=d),
+    "coplanar": lambda rng, d: np.concatenate([rng.normal(size=(9, 2)), np.zeros((9, d - 2))], 1),
+    "duplicates": lambda rng, d: np.repeat(rng.normal(size=(3, d)), 4, 0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DEGENERATE))
+def test_degenerate_hulls_finite_values_and_gradients(name, dtype):
+    rng = np.random.default_rng(4)
+    for dim in (2, 3):
+        v = DEGENERATE[name](rng, dim)
+        q = np.concatenate([hull_queries(rng, v, 4, 6), v[:1], v[-1:], [v.mean(0)]])
+        v = np.concatenate([v, np.repeat(v[:1], 12 - len(v), 0)])  # fixed shapes: one compile
+        vj, qj = jnp.asarray(v, dtype), jnp.asarray(q, dtype)
+        c = np.asarray(_proj(qj, vj), np.float64)
+        assert np.isfinite(c).all()
+        vr, qr = v.astype(dtype).astype(np.float64), q.astype(dtype).astype(np.float64)
+        for x, got in zip(qr, c):
+            ref, _ = hull_closest_reference(vr, x)
+            tol = 1e-9 if dtype == np.float64 else 1e-5
+            assert np.linalg.norm(got - ref) <= tol * max(1, np.abs(vr - x).max())
+        jp = _jac(qj, vj)
+        for j in jp:
+            assert np.isfinite(np.asarray(j)).all()
+
+
+_jac = jax.jit(jax.vmap(jax.jacrev(lambda x, vv: jl.project_convex(x, jl.Polytope(vv)), argnums=(0, 1)),
+                        in_axes=(0, None)))
+
+
+def _feature_stable(v, x, h=1e-5):
+    """Whether the active feature (support size) is the same at x and nearby (no switch)."""
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([x[None], x + h * rng.normal(size=(6,) + x.shape)])
+    _, info = _proj_info(jnp.asarray(xs), jnp.asarray(v))
+    return bool(np.all(np.asarray(info.support_size) == int(info.support_size[0])))
+
+
+def _flat(dim, n=8):
+    f = jax.jit(lambda z: jl.project_convex(z[:dim], jl.Polytope(z[dim:].reshape(n, dim))))
+    return f, jax.jit(jax.jacrev(f)), jax.jit(jax.jacfwd(f))
+
+
+_FLAT = {2: _flat(2), 3: _flat(3)}
+
+
+def test_gradients_match_finite_differences():
+    rng = np.random.default_rng(5)
+    seen = set()
+    checked = 0
+    for trial in range(60):
+        dim = 3 if trial % 2 else 2
+        v = rng.normal(size=(8, dim))
+        x = v.mean(0) + rng.normal(size=dim) * rng.uniform(1.5, 4)
+        if not _feature_stable(v, x):
+            continue
+        _, info = _proj_info(jnp.asarray(x), jnp.asarray(v))
+        seen.add((dim, int(info.support_size)))
+        f, jr_fn, jf_fn = _FLAT[dim]
+        z = np.concatenate([x, v.ravel()])
+        jr = np.asarray(jr_fn(jnp.asarray(z)))
+        jf = np.asarray(jf_fn(jnp.asarray(z)))
+        fd = fd_jacobian(f, z, eps=1e-6)
+        np.testing.assert_allclose(jr, fd, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
+        checked += 1
+    assert checked >= 30
+    # vertex, edge and (3D) face features all exercised
+    assert {(2, 1), (2, 2), (3, 1), (3, 2), (3, 3)} <= seen, seen
+
+
+def test_ellipsoid_shape_reproduces_project_ellipsoid(dtype):
+    rng = np.random.default_rng(6)
+    for dim in (2, 3):
+        ref_fn = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
+
+        @jax.jit
+        def both(p, r, ref_fn=ref_fn):
+            def f(x):
+                return jl.project_convex(x, jl.EllipsoidShape(r), max_iters=256)
+
+            ja = jax.vmap(jax.jacrev(f))(p[:50])
+            jb = jax.vmap(jax.jacrev(lambda x: ref_fn(x, r)))(p[:50])
+            return f(p), ref_fn(p, r), ja, jb
+
+        r = jnp.asarray(rng.uniform(0.2, 1.0, dim), dtype)
+        p = jnp.asarray(rng.normal(size=(300, dim)) * rng.uniform(0.3, 5, (300, 1)), dtype)
+        c, ref, ja, jb = both(p, r)
+        # f32: both routes carry their own rounding (measured by experiments.bench_convex)
+        np.testing.assert_allclose(np.asarray(c), np.asarray(ref), atol=1e-6 if dtype == np.float64 else 3e-5)
+        np.testing.assert_allclose(np.asarray(ja), np.asarray(jb), atol=1e-6 if dtype == np.float64 else 1e-4)
+
+
+def test_shape_combinators():
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(10, 3))
+    m = rng.normal(size=(3, 3))
+    off = rng.normal(size=3)
+    box = jl.Polytope(np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float))
+    q = rng.normal(size=(40, 3)) * 3
+    # affine image of a hull == hull of the mapped vertices
+    a = jl.project_convex(jnp.asarray(q), jl.AffineShape(jl.Polytope(v), m, off))
+    b = jl.project_convex(jnp.asarray(q), jl.Polytope(v @ m.T + off))
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+    # Minkowski sum of two hulls == hull of the pairwise sums
+    w = rng.normal(size=(5, 3)) * 0.3
+    s = jl.project_convex(jnp.asarray(q), jl.Polytope(v) + jl.Polytope(w))
+    t = jl.project_convex(jnp.asarray(q), jl.Polytope((v[:, None] + w[None]).reshape(-1, 3)))
+    np.testing.assert_allclose(np.asarray(s), np.asarray(t), atol=1e-12)
+    # a rounded box (box + ball): distance = distance to the box − radius, outside
+    rb = jl.MinkowskiSum(box, jl.EllipsoidShape(jnp.full(3, 0.25)))
+    far = q[np.abs(q).max(1) > 2]
+    c = jl.project_convex(jnp.asarray(far), rb, max_iters=256)
+    cb = jl.project_convex(jnp.asarray(far), box)
+    d_rb = np.linalg.norm(far - np.asarray(c), axis=1)
+    d_box = np.linalg.norm(far - np.asarray(cb), axis=1)
+    np.testing.assert_allclose(d_rb, d_box - 0.25, atol=1e-6)
+    # shapes are pytrees: jit with the shape as an argument, vmap over a batch of hulls
+    f = jax.jit(lambda sh, x: jl.project_convex(x, sh))
+    np.testing.assert_allclose(np.asarray(f(jl.Polytope(v), jnp.asarray(q))),
+                               np.asarray(jl.project_convex(jnp.asarray(q), jl.Polytope(v))), atol=1e-14)
+    vb = jnp.asarray(rng.normal(size=(4, 10, 3)))
+    out = jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv)))(vb, jnp.asarray(q[:4]))
+    for i in range(4):
+        np.testing.assert_array_equal(np.asarray(out[i]), np.asarray(jl.project_convex(jnp.asarray(q[i]),
+                                                                                        jl.Polytope(vb[i]))))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**30), dim=st.sampled_from([2, 3]), n=st.sampled_from([1, 2, 3, 5, 40]),
+       far=st.sampled_from([1e-9, 1e-3, 1.0, 1e3, 1e6]))
+def test_property_optimality(seed, dim, n, far):
+    """The result lies in the hull (KKT: no vertex beyond the plane through c normal to p − c)."""
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, dim))
+    d = rng.normal(size=dim)
+    x = v.mean(0) + d / np.linalg.norm(d) * (np.ptp(v, 0).max() + far)
+    c = np.asarray(_one(jnp.asarray(x), jnp.asarray(v)))
+    g = ((v - c) @ (x - c)).max()
+    assert g <= 1e-9 * max(1.0, np.abs(x).max()) ** 2
+    assert np.isfinite(c).all()
+
+
+_one = jax.jit(lambda x, v: jl.project_convex(x, jl.Polytope(v)))
+
+
+def test_nan_and_bad_input():
+    v = jnp.asarray(np.random.default_rng(8).normal(size=(6, 3)))
+    out = jl.project_convex(jnp.array([[np.nan, 0, 0], [np.inf, 0, 0], [0.1, 0.2, 0.3]]), jl.Polytope(v))
+    assert np.isnan(np.asarray(out[:2])).all() and np.isfinite(np.asarray(out[2])).all()
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        jl.project_convex(jnp.zeros(2), jl.Polytope(v))
+    with pytest.raises(ValueError, match=r"vertices must have shape \(n, 2\) or \(n, 3\)"):
+        jl.Polytope(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="trailing size 4"):
+        jl.Polytope(np.zeros((5, 4)))
+    with pytest.raises(ValueError, match="different dimension"):
+        jl.Polytope(np.zeros((3, 2))) + jl.Polytope(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"matrix must have shape \(3, 3\)"):
+        jl.AffineShape(jl.Polytope(v), np.eye(2))
+    with pytest.raises(ValueError, match=r"points must have shape \(n, 3\)"):
+        jl.ConvexHull(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="norm <= 1"):
+        jl.ConvexHull(np.full((4, 3), 0.9))
+    with pytest.raises(ValueError, match="finite"):
+        jl.SwingHull((-1, 1), np.array([[np.nan, 0.0]]))
+
+
+def _qvec_quat(v):
+    v = np.asarray(v, float)
+    return np.concatenate([np.sqrt(1 - np.sum(v * v, -1, keepdims=True)), v], -1)
+
+
+def test_convex_hull_limit_by_hand():
+    s = 0.3
+    corners = np.array([[x, y, z] for x in (-s, s) for y in (-s, s) for z in (-s, s)])
+    lim = jl.ConvexHull(_qvec_quat(corners))  # given as quaternions (sign-free)
+    lim_v = jl.ConvexHull(corners)  # given as quaternion vectors
+    q = _qvec_quat([[0.6, 0.0, 0.0], [0.1, -0.2, 0.25], [0.5, 0.5, 0.0]])
+    want = _qvec_quat([[s, 0, 0], [0.1, -0.2, 0.25], [s, s, 0]])
+    for li in (lim, lim_v):
+        np.testing.assert_allclose(np.asarray(_CLAMP(li, q)), want, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(_CLAMP(li, -q)), want, atol=1e-12)
+    assert (np.asarray(_VIOL(lim, q)) <= 1e-9).tolist() == [False, True, False]
+    np.testing.assert_allclose(float(_VIOL(lim, q)[0]), 2 * np.arcsin(0.6) - 2 * np.arcsin(s), atol=1e-12)
+    # the measured poses themselves are inside
+    assert float(_VIOL(lim, _qvec_quat(corners)).max()) <= 1e-12
+
+
+def test_swing_hull_matches_swing_twist_for_a_fine_polygon():
+    # a 400-gon inscribed in the swing ellipse: its clamps lie inside the SwingTwist limit and
+    # within an edge length (the polygon's closest point may be a vertex) of SwingTwist's clamps
+    from experiments.problems import random_quats
+
+    a1, a2 = 0.9, 0.5
+    t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    poly = np.stack([np.sin(a1 / 2) * np.cos(t), np.sin(a2 / 2) * np.sin(t)], 1)
+    edge = np.linalg.norm(poly[1] - poly[0]) * 2  # qvec length -> rotation angle (x2, small angles)
+    q = jnp.asarray(random_quats(500, seed=9))
+    for axis in ("x", "y", "z"):
+        for order in ("swing_twist", "twist_swing"):
+            hull = jl.SwingHull((-0.4, 0.7), poly, twist_axis=axis, order=order)
+            ell = jl.SwingTwist((-0.4, 0.7), (a1, a2), twist_axis=axis, order=order)
+            ch, ce = _CLAMP(hull, q), _CLAMP(ell, q)
+            d = np.abs(np.asarray(jl.quat_angle(jl.quat_mul(jl.quat_conj(ch), ce))))
+            assert d.max() < 1.5 * edge, (axis, order, d.max(), edge)
+            assert float(_VIOL(ell, ch).max()) < 1e-9
+
+
+_CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
+_VIOL = jax.jit(lambda lim, x: lim.violation(x))
+
+
+def test_swing_hull_from_quaternions_keeps_measured_swings():
+    rng = np.random.default_rng(11)
+    frame = jl.quat_normalize(jnp.asarray(rng.normal(size=4)))
+    # measured poses: swings (about axes ⟂ y) composed with twists inside the interval
+    sw_axis = np.stack([np.cos(th := rng.uniform(0, 2 * np.pi, 12)), np.zeros(12), np.sin(th)], 1)
+    sw_ang = rng.uniform(0.2, 1.2, (12, 1))
+    swing = np.concatenate([np.cos(sw_ang / 2), np.sin(sw_ang / 2) * sw_axis], 1)
+    tw_ang = rng.uniform(-0.3, 0.5, (12, 1))
+    twist = np.concatenate([np.cos(tw_ang / 2), np.zeros((12, 1)), np.sin(tw_ang / 2), np.zeros((12, 1))], 1)
+    for order in ("swing_twist", "twist_swing"):
+        rel = jl.quat_mul(swing, twist) if order == "swing_twist" else jl.quat_mul(twist, swing)
+        poses = jl.quat_mul(frame, rel)
+        lim = jl.SwingHull((-0.3, 0.5), poses, twist_axis="y", order=order, frame=frame)
+        assert float(_VIOL(lim, poses).max()) < 1e-12
