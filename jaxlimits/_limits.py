@@ -45,6 +45,7 @@ from ._quaternion import (
     _eps,
     _quat,
     _safe_atan2,
+    _sum_last,
     quat_angle,
     quat_canonical,
     quat_conj,
@@ -489,7 +490,7 @@ class EllipticCylinder(JointLimit):
         # Keep the twist component; if the two clamps leave the unit ball, shrink the swing
         # part onto it (radially in the swing plane), which stays inside both clamps.
         room = 1 - vt * vt
-        u2 = jnp.sum(u * u, -1)
+        u2 = _sum_last(u * u)
         big = u2 > room
         u = jnp.where(big[..., None], u * jnp.sqrt(room / jnp.where(big, u2, 1))[..., None], u)
         comp = [None, None, None]
@@ -506,14 +507,14 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
     """
     o1 = clamp_vec(q[..., 1:])
     o2 = clamp_vec(-q[..., 1:])
-    d1 = jnp.abs(jnp.sum(q * o1, -1))
-    d2 = jnp.abs(jnp.sum(q * o2, -1))
+    d1 = jnp.abs(_sum_last(q * o1))
+    d2 = jnp.abs(_sum_last(q * o2))
     use2 = (q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))) & (d2 > d1)
     return jnp.where(use2[..., None], o2, o1)
 
 
 def _vec_to_quat_onto_ball(v: Array) -> Array:
-    n2 = jnp.sum(v * v, -1, keepdims=True)
+    n2 = _sum_last(v * v, keepdims=True)
     big = n2 > 1
     v = jnp.where(big, v * jax.lax.rsqrt(jnp.where(big, n2, 1)), v)
     return qvec_to_quat(v)

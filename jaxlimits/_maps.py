@@ -32,6 +32,7 @@ from ._quaternion import (
     _quat,
     _safe_atan2,
     _safe_norm,
+    _sum_last,
     _vec,
     quat_canonical,
     quat_mul,
@@ -73,7 +74,7 @@ def qvec_to_quat(v: ArrayLike) -> Float[Array, "*batch 4"]:
     only to it there.
     """
     v = _vec(v)
-    w2 = 1 - jnp.sum(v * v, axis=-1)
+    w2 = 1 - _sum_last(v * v)
     pos = w2 > 0
     w = jnp.where(pos, jnp.sqrt(jnp.where(pos, w2, 1)), 0)
     return jnp.concatenate([w[..., None], v], axis=-1)
@@ -86,7 +87,7 @@ def _expmap_scale(q: Array) -> Array:
     """For canonical unit q: θ/|v| with θ = 2·atan2(|v|, w), by a series for small |v|."""
     w = q[..., 0]
     v = q[..., 1:]
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = _sum_last(v * v)
     eps = _eps(q.dtype)
     small = n2 < math.sqrt(eps)  # |v| < eps^(1/4): three series terms reach full precision
     n = jnp.sqrt(jnp.where(small, 1, n2))
@@ -138,7 +139,7 @@ def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
     :func:`quat_to_expmap` holds up to the sign of q.
     """
     r = _vec(r, "r")
-    t2 = jnp.sum(r * r, axis=-1)
+    t2 = _sum_last(r * r)
     eps = _eps(r.dtype)
     small = t2 < math.sqrt(eps)
     t = jnp.sqrt(jnp.where(small, 1, t2))
@@ -155,7 +156,7 @@ def qvec_to_expmap(v: ArrayLike) -> Float[Array, "*batch 3"]:
     returned gradient there is finite but one-sided).
     """
     v = _vec(v)
-    n2 = jnp.sum(v * v, axis=-1)
+    n2 = _sum_last(v * v)
     eps = _eps(v.dtype)
     small = n2 < math.sqrt(eps)
     inner = (~small) & (n2 < 1)
@@ -191,7 +192,7 @@ def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
 def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
     """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere."""
     p = _vec(p, "p")
-    p2 = jnp.sum(p * p, axis=-1, keepdims=True)
+    p2 = _sum_last(p * p, keepdims=True)
     return jnp.concatenate([1 - p2, 2 * p], axis=-1) / (1 + p2)
 
 

@@ -48,13 +48,26 @@ def _vec(v: ArrayLike, name: str = "v") -> Array:
     return v
 
 
+def _sum_last(x: Array, keepdims: bool = False) -> Array:
+    """Sum over the (small, static) trailing axis as explicit adds.
+
+    ``jnp.sum(x, -1)`` over a size-3/4 axis becomes an XLA reduction, which the CPU backend runs as
+    its own (XNNPACK) kernel instead of fusing it with the elementwise work around it; the
+    unrolled adds fuse (a jitted Hinge clamp: 9 fusions, 3 of them reductions -> 8 loop fusions).
+    """
+    out = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        out = out + x[..., i]
+    return out[..., None] if keepdims else out
+
+
 def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
 
 
 def _safe_norm(v: Array, axis: int = -1) -> Array:
     """Euclidean norm whose gradient at exactly zero is zero instead of NaN (double where)."""
-    n2 = jnp.sum(v * v, axis=axis)
+    n2 = _sum_last(v * v) if axis in (-1, v.ndim - 1) else jnp.sum(v * v, axis=axis)
     pos = n2 > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1)), 0)
 
@@ -96,10 +109,10 @@ def quat_conj(q: ArrayLike) -> Float[Array, "*batch 4"]:
 def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """``q / |q|``. A zero or non-finite quaternion gives NaN (never raises)."""
     q = _quat(q)
-    n2 = jnp.sum(q * q, axis=-1, keepdims=True)
+    n2 = _sum_last(q * q, keepdims=True)
     ok = (n2 > 0) & jnp.isfinite(n2)
     safe = jnp.where(ok, q, jnp.array([1, 0, 0, 0], q.dtype))
-    out = safe / jnp.sqrt(jnp.sum(safe * safe, axis=-1, keepdims=True))
+    out = safe / jnp.sqrt(_sum_last(safe * safe, keepdims=True))
     return jnp.where(ok, out, jnp.nan)
 
 

@@ -17,7 +17,7 @@ import math
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._quaternion import _as_float, _eps, _quat, quat_conj, quat_mul
+from ._quaternion import _as_float, _eps, _quat, _sum_last, quat_conj, quat_mul
 
 __all__ = ["swing_twist", "twist_swing", "clamp_angle"]
 
@@ -43,7 +43,7 @@ def _axis_spec(twist_axis, dtype) -> int | Array:
 def _twist_parts(q: Array, axis: int | Array) -> tuple[Array, Array, Array, Array]:
     """(tw, tp, n, sing): the normalized twist (tw, tp) about the axis, n = |(w, v·a)|."""
     w = q[..., 0]
-    p = q[..., 1 + axis] if isinstance(axis, int) else jnp.sum(q[..., 1:] * axis, axis=-1)
+    p = q[..., 1 + axis] if isinstance(axis, int) else _sum_last(q[..., 1:] * axis)
     n2 = w * w + p * p
     eps = _eps(q.dtype)
     sing = n2 <= eps * eps

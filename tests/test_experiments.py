@@ -6,7 +6,7 @@ import os
 import numpy as np
 
 from experiments import __main__ as demo
-from experiments import bench_projection
+from experiments import bench, bench_convex, bench_projection
 
 
 def test_demo_quick():
@@ -30,3 +30,26 @@ def test_bench_projection_quick():
         assert r["ns_fwd"] > 0 and r["optx_ns_fwd"] > 0
     with open(os.path.join(bench_projection.RESULTS, "bench_projection_quick.json")) as f:
         assert json.load(f)["quick"] is True
+
+
+def test_bench_convex_quick():
+    res = bench_convex.main(["--quick"])
+    for r in res["accuracy"]:
+        assert r["finite"]
+        assert r["max_dist_err"] <= (1e-5 if r["dtype"] == "float32" else 1e-9)
+        assert r["at_cap"] == 0
+    for r in res["ellipsoid"]:
+        assert r["max_point_err"] <= (3e-5 if r["dtype"] == "float32" else 1e-6)
+    assert all(r["fwd_ns_per_query"] > 0 for r in res["throughput"])
+    assert os.path.exists(os.path.join(bench_convex.RESULTS, "bench_convex_quick.json"))
+
+
+def test_bench_quick():
+    res = bench.main(["--quick"])
+    assert {r["limit"] for r in res["rows"]} == {"Hinge", "SwingTwist qvec swing_twist", "ConvexHull (32)"}
+    for r in res["rows"]:
+        assert r["vjp_nan"] == 0
+        assert r["clamp_ns"] > 0 and r["floor_ns"] > 0
+    for a in res["numpy"]["agreement"]:
+        assert a["max_abs_diff_vs_numpy"] <= (1e-5 if a["dtype"] == "float32" else 1e-12)
+    assert len(res["scaling_n"]) == 5 and len(res["scaling_joints"]) == 3

@@ -1,0 +1,299 @@
+"""Performance of every limit type: ns per rotation for clamp and clamp+VJP, the memory floor,
+a NumPy baseline, compile time, latency, peak memory, and scaling.
+
+    python -m experiments.bench [--quick]
+
+All figures come from one run on one machine, side by side:
+- per limit type, dtype and batch size (1, 1e2, 1e4, 1e6): ns per rotation of ``jit(clamp)`` and
+  of ``jit(vjp of clamp)`` (forward + reverse pass w.r.t. q), their ratio, NaN count in the VJP;
+- the floor: an elementwise pass (read (n, 4), write (n, 4): ``q * 1.0001``) on the same array;
+- compile time of ``jit(vmap(clamp))``, single-rotation latency (jitted, dispatch included),
+  peak memory at 1e6 from XLA's memory analysis (arguments + outputs + temporaries), as a
+  multiple of the input array's size;
+- a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
+  writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
+  timed on the same data, and its agreement with the JAX result;
+- scaling: time vs batch size 1 .. 1e7 and vs the number of joints per call (a (n, J, 4) array,
+  one limit per joint by broadcasting).
+
+Prints tables, writes experiments/results/bench.json and bench.png (log-log scaling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxlimits as jl  # noqa: E402
+from experiments.problems import random_quats  # noqa: E402
+
+RESULTS = os.path.join(os.path.dirname(__file__), "results")
+D = np.deg2rad
+
+
+def limits() -> dict[str, jl.JointLimit]:
+    """One shoulder-like limit of every type (same ranges as the demo)."""
+    pts = random_quats(32, seed=3)
+    pts[:, 0] = np.abs(pts[:, 0]) + 1.5
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    out = {"Hinge": jl.Hinge(D(-60), D(90), "x"),
+           "EulerBox": jl.EulerBox(D([-60, -80, -70]), D([90, 80, 70]), "XYZ")}
+    for space in ("qvec", "expmap", "mrp"):
+        for order in ("swing_twist", "twist_swing"):
+            out[f"SwingTwist {space} {order}"] = jl.SwingTwist(D((-60, 90)), D((100, 70)), space=space, order=order)
+    out["EllipticCylinder"] = jl.EllipticCylinder(D((-60, 90)), D((100, 70)))
+    out["Ellipsoid"] = jl.Ellipsoid(D((150, 100, 70)))
+    out["ConvexHull (32)"] = jl.ConvexHull(pts)
+    out["SwingHull (32)"] = jl.SwingHull(D((-60, 90)), pts)
+    return out
+
+
+def _progress(msg):
+    print(f"  .. {msg}", file=sys.stderr, flush=True)
+
+
+def _best(fn, *args, reps):
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _reps(n):
+    return 20 if n <= 10_000 else (5 if n < 1_000_000 else 2)
+
+
+def _data(n, dtype, seed=0):
+    return jnp.asarray(random_quats(n, seed=seed), dtype)
+
+
+def _clamp_of(lim, q):
+    return lim.clamp(q)
+
+
+def floor_fn(q):
+    return q * 1.0001
+
+
+def measure(name, lim, n, dtype):
+    q = _data(n, dtype)
+    clamp = jax.jit(_clamp_of)
+    ct = jnp.asarray(np.random.default_rng(1).normal(size=q.shape), dtype)
+
+    def vjp(lim_, x, t):
+        out, pull = jax.vjp(lim_.clamp, x)
+        return out, pull(t)[0]
+
+    vjp = jax.jit(vjp)
+    floor = jax.jit(floor_fn)
+    jax.block_until_ready((clamp(lim, q), vjp(lim, q, ct), floor(q)))
+    r = _reps(n)
+    t_f = _best(floor, q, reps=r)
+    t_c = _best(clamp, lim, q, reps=r)
+    t_v = _best(vjp, lim, q, ct, reps=r)
+    g = np.asarray(vjp(lim, q, ct)[1])
+    row = {"limit": name, "dtype": np.dtype(dtype).name, "n": n, "floor_ns": t_f / n * 1e9,
+           "clamp_ns": t_c / n * 1e9, "vjp_ns": t_v / n * 1e9, "clamp_over_floor": t_c / t_f,
+           "vjp_over_clamp": t_v / t_c, "vjp_nan": int((~np.isfinite(g)).sum())}
+    if n == 1_000_000:
+        mem = clamp.lower(lim, q).compile().memory_analysis()
+        if mem is not None:
+            peak = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+            row["peak_bytes"] = int(peak)
+            row["peak_over_input"] = peak / (q.size * q.dtype.itemsize)
+            row["temp_over_input"] = mem.temp_size_in_bytes / (q.size * q.dtype.itemsize)
+    return row
+
+
+def compile_and_latency(name, lim, dtype):
+    q1 = _data(1, dtype)[0]
+    qb = _data(1000, dtype)
+    t0 = time.perf_counter()
+    jax.jit(jax.vmap(lim.clamp)).lower(qb).compile()
+    t_compile = time.perf_counter() - t0
+    f = jax.jit(lim.clamp)
+    jax.block_until_ready(f(q1))
+    lat = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(q1))
+        lat.append(time.perf_counter() - t0)
+    return {"limit": name, "dtype": np.dtype(dtype).name, "compile_s": t_compile,
+            "latency_us_median": float(np.median(lat) * 1e6), "latency_us_p90": float(np.percentile(lat, 90) * 1e6)}
+
+
+# ----------------------------------------------------------------------------- NumPy baseline
+
+
+def numpy_swing_twist_clamp(q, twist_lo, twist_hi, a1, a2, newton_steps=20):
+    """Vectorized float64 NumPy SwingTwist.clamp, qvec space, swing_twist order, twist axis x.
+
+    q = s ⊗ t: t = (w, x, 0, 0)/norm, s = q ⊗ t*; twist angle clamped to the nearest limit; the
+    swing's (y, z) clamped to the ellipse (sin(a1/2), sin(a2/2)) by Newton on the secular equation
+    from the lower bound (the textbook route); w rebuilt; q' = s' ⊗ t'.
+    """
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q * np.where(q[:, :1] < 0, -1, 1)
+    w, x, y, z = q.T
+    n = np.hypot(w, x)
+    tw = np.where(n > 0, w / np.where(n > 0, n, 1), 1.0)
+    tx = np.where(n > 0, x / np.where(n > 0, n, 1), 0.0)
+    # s = q ⊗ conj(t), t = (tw, tx, 0, 0)
+    sy = y * tw - z * tx
+    sz = z * tw + y * tx
+    theta = 2 * np.arctan2(tx, tw)
+    inside = (theta >= twist_lo) & (theta <= twist_hi)
+    d_lo = np.abs(np.angle(np.exp(1j * (theta - twist_lo))))
+    d_hi = np.abs(np.angle(np.exp(1j * (theta - twist_hi))))
+    theta = np.where(inside, theta, np.where(d_lo <= d_hi, twist_lo, twist_hi))
+    ctw, ctx = np.cos(theta / 2), np.sin(theta / 2)
+    ra, rb = np.sin(a1 / 2), np.sin(a2 / 2)
+    py, pz = np.abs(sy), np.abs(sz)
+    out = (py / ra) ** 2 + (pz / rb) ** 2 > 1
+    t = np.maximum(0, np.maximum(ra * py - ra * ra, rb * pz - rb * rb))
+    for _ in range(newton_steps):
+        ey, ez = ra * py / (ra * ra + t), rb * pz / (rb * rb + t)
+        f = ey * ey + ez * ez - 1
+        df = -2 * (ey * ey / (ra * ra + t) + ez * ez / (rb * rb + t))
+        t = np.where(out, t - f / np.where(df != 0, df, -1), t)
+    cy = np.where(out, ra * ra * py / (ra * ra + t), py) * np.sign(sy)
+    cz = np.where(out, rb * rb * pz / (rb * rb + t), pz) * np.sign(sz)
+    cw = np.sqrt(np.maximum(0, 1 - cy * cy - cz * cz))
+    # q' = s' ⊗ t', s' = (cw, 0, cy, cz), t' = (ctw, ctx, 0, 0)
+    res = np.stack([cw * ctw, cw * ctx, cy * ctw + cz * ctx, cz * ctw - cy * ctx], -1)
+    return res * np.where(res[:, :1] < 0, -1, 1)
+
+
+def numpy_baseline(n):
+    q64 = random_quats(n, seed=0)
+    lo, hi, a1, a2 = D(-60), D(90), D(100), D(70)
+    numpy_swing_twist_clamp(q64[:1000], lo, hi, a1, a2)
+    t = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        ref = numpy_swing_twist_clamp(q64, lo, hi, a1, a2)
+        t = min(t, time.perf_counter() - t0)
+    lim = jl.SwingTwist((lo, hi), (a1, a2))
+    rows = []
+    for dtype in (np.float64, np.float32):
+        c = np.asarray(jax.jit(_clamp_of)(lim, jnp.asarray(q64, dtype)), np.float64)
+        err = np.minimum(np.abs(c - ref).max(-1), np.abs(c + ref).max(-1))
+        rows.append({"dtype": np.dtype(dtype).name, "max_abs_diff_vs_numpy": float(err.max())})
+    return {"n": n, "numpy_ns": t / n * 1e9, "agreement": rows}
+
+
+# ----------------------------------------------------------------------------- scaling
+
+
+def scaling(sizes, joints, dtype=np.float32):
+    lim = jl.SwingTwist(D((-60, 90)), D((100, 70)))
+    clamp = jax.jit(_clamp_of)
+    floor = jax.jit(floor_fn)
+    by_n = []
+    for n in sizes:
+        q = _data(n, dtype)
+        jax.block_until_ready((clamp(lim, q), floor(q)))
+        r = _reps(n)
+        by_n.append({"n": n, "clamp_s": _best(clamp, lim, q, reps=r), "floor_s": _best(floor, q, reps=r)})
+        _progress(f"scaling n={n}")
+    by_j = []
+    n_rot = sizes[-2] if len(sizes) > 1 else sizes[0]
+    for j in joints:
+        rng = np.random.default_rng(j)
+        lim_j = jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, j), rng.uniform(0.1, 1.5, j)], -1),
+                              rng.uniform(0.2, 2.0, (j, 2)))
+        q = _data(max(1, n_rot // j) * j, dtype).reshape(-1, j, 4)
+        jax.block_until_ready(clamp(lim_j, q))
+        t = _best(clamp, lim_j, q, reps=_reps(q.shape[0] * j))
+        m = q.shape[0] * j
+        by_j.append({"joints": j, "rotations": m, "clamp_s": t, "ns_per_rotation": t / m * 1e9})
+    return by_n, by_j
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    quick = args.quick
+    sizes = [1, 100, 10_000] if quick else [1, 100, 10_000, 1_000_000]
+    lims = limits()
+    if quick:
+        lims = {k: lims[k] for k in ("Hinge", "SwingTwist qvec swing_twist", "ConvexHull (32)")}
+    rows, lat = [], []
+    for name, lim in lims.items():
+        for dtype in (np.float32, np.float64):
+            for n in sizes:
+                rows.append(measure(name, lim, n, dtype))
+            lat.append(compile_and_latency(name, lim, dtype))
+            _progress(f"{name} {np.dtype(dtype).name}")
+    base = numpy_baseline(10_000 if quick else 1_000_000)
+    by_n, by_j = scaling([1, 10, 100, 1000, 10_000] if quick else [10**k for k in range(8)],
+                         [1, 4, 16] if quick else [1, 2, 4, 8, 16, 32, 64])
+
+    big = max(sizes)
+    print(f"\nns per rotation at n = {big} (floor: elementwise pass over the same (n, 4) array), "
+          f"{jax.devices()[0].device_kind}")
+    print(f"{'limit':<30} {'dtype':>7} {'floor':>6} {'clamp':>8} {'c/floor':>7} {'+VJP':>8} {'vjp/c':>6} "
+          f"{'NaN':>4} {'peak/in':>7} {'compile s':>9} {'lat µs':>7}")
+    for r in rows:
+        if r["n"] != big:
+            continue
+        lr = next(x for x in lat if x["limit"] == r["limit"] and x["dtype"] == r["dtype"])
+        print(f"{r['limit']:<30} {r['dtype']:>7} {r['floor_ns']:6.2f} {r['clamp_ns']:8.1f} "
+              f"{r['clamp_over_floor']:7.1f} {r['vjp_ns']:8.1f} {r['vjp_over_clamp']:6.2f} {r['vjp_nan']:>4} "
+              f"{r.get('peak_over_input', float('nan')):7.1f} {lr['compile_s']:9.2f} {lr['latency_us_median']:7.1f}")
+    print(f"\nNumPy float64 SwingTwist.clamp (qvec, vectorized, 20 Newton steps), n = {base['n']}: "
+          f"{base['numpy_ns']:.1f} ns/rotation; max |JAX − NumPy| "
+          + ", ".join(f"{a['dtype']} {a['max_abs_diff_vs_numpy']:.1e}" for a in base["agreement"]))
+    print("\nscaling, SwingTwist qvec float32: n, clamp ns/rot, floor ns/rot")
+    for r in by_n:
+        print(f"  {r['n']:>9} {r['clamp_s'] / r['n'] * 1e9:10.1f} {r['floor_s'] / r['n'] * 1e9:8.2f}")
+    print("joints per call (one limit per joint, broadcast): joints, rotations, ns/rot")
+    for r in by_j:
+        print(f"  {r['joints']:>4} {r['rotations']:>9} {r['ns_per_rotation']:8.1f}")
+
+    out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat, "numpy": base,
+           "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
+    os.makedirs(RESULTS, exist_ok=True)
+    name = "bench_quick" if quick else "bench"
+    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
+        json.dump(out, f, indent=1)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+        ns = [r["n"] for r in by_n]
+        ax[0].loglog(ns, [r["clamp_s"] for r in by_n], "o-", label="SwingTwist.clamp f32")
+        ax[0].loglog(ns, [r["floor_s"] for r in by_n], "s--", label="floor (elementwise pass)")
+        ax[0].set_xlabel("rotations per call")
+        ax[0].set_ylabel("seconds per call")
+        ax[0].legend()
+        js = [r["joints"] for r in by_j]
+        ax[1].semilogx(js, [r["ns_per_rotation"] for r in by_j], "o-")
+        ax[1].set_xlabel("joints per call")
+        ax[1].set_ylabel("ns per rotation")
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, name + ".png"), dpi=120)
+    except ImportError:
+        pass
+    return out
+
+
+if __name__ == "__main__":
+    main()
