@@ -228,10 +228,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
     quick = args.quick
-    sizes = [1, 100, 10_000] if quick else [1, 100, 10_000, 1_000_000]
+    sizes = [1, 1000] if quick else [1, 100, 10_000, 1_000_000]
     lims = limits()
     if quick:
-        lims = {k: lims[k] for k in ("Hinge", "SwingTwist qvec swing_twist", "ConvexHull (32)")}
+        lims = {k: lims[k] for k in ("Hinge", "SwingTwist qvec swing_twist")}
     rows, lat = [], []
     for name, lim in lims.items():
         for dtype in (np.float32, np.float64):
@@ -239,9 +239,9 @@ def main(argv=None):
                 rows.append(measure(name, lim, n, dtype))
             lat.append(compile_and_latency(name, lim, dtype))
             _progress(f"{name} {np.dtype(dtype).name}")
-    base = numpy_baseline(10_000 if quick else 1_000_000)
-    by_n, by_j = scaling([1, 10, 100, 1000, 10_000] if quick else [10**k for k in range(8)],
-                         [1, 4, 16] if quick else [1, 2, 4, 8, 16, 32, 64])
+    base = numpy_baseline(1000 if quick else 1_000_000)
+    by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
+                         [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])
 
     big = max(sizes)
     print(f"\nns per rotation at n = {big} (floor: elementwise pass over the same (n, 4) array), "

@@ -177,14 +177,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
-    n_hulls = 14 if args.quick else 10_000
+    n_hulls = 7 if args.quick else 10_000
     acc, its = [], {}
     for dim in (3, 2):
         rows, it = accuracy(n_hulls, dim)
         acc += rows
         its[dim] = it
     ell = ellipsoid_check(200 if args.quick else 5000, 1 if args.quick else 8)
-    thr = throughput(500 if args.quick else 100_000)
+    thr = throughput(200 if args.quick else 100_000)
 
     print(f"\nGJK vs NNLS reference, {n_hulls} hulls per dim, 9 queries each (errors / scale)")
     print(f"{'dim':>3} {'dtype':>7} {'hulls':>13} {'queries':>7} {'n':>6} {'dist err':>9} {'point err':>9} "

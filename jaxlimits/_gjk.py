@@ -254,7 +254,7 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         facet_normal = n, den
     elif m == 3:  # d == 2: a full-dimensional triangle
         det = _cross2(es[0], es[1])
-        ok = jnp.abs(det) > eps * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
+        ok = jnp.abs(det) > eps**2 * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
         den = jnp.where(ok, det, 1)
         a, b, c = pts
         lam = jnp.stack([_cross2(b, c - b), _cross2(c, a - c), _cross2(a, b - a)]) / den
@@ -262,7 +262,10 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         e1, e2, e3 = es
         vol = jnp.dot(e1, jnp.cross(e2, e3))
         scale = jnp.sqrt(jnp.dot(e1, e1) * jnp.dot(e2, e2) * jnp.dot(e3, e3))
-        ok = jnp.abs(vol) > eps * scale
+        # only exact / underflowing degeneracy is refused: a tetrahedron (or triangle in 2D)
+        # whose volume is at the rounding level decides "inside" with an error at the rounding
+        # level (thin needles in float32 reach relative volumes ~eps)
+        ok = jnp.abs(vol) > eps**2 * scale
         den = jnp.where(ok, vol, 1)
         a, b, c, e = pts
         lam = jnp.stack([

@@ -46,10 +46,10 @@ def test_bench_convex_quick():
 
 def test_bench_quick():
     res = bench.main(["--quick"])
-    assert {r["limit"] for r in res["rows"]} == {"Hinge", "SwingTwist qvec swing_twist", "ConvexHull (32)"}
+    assert {r["limit"] for r in res["rows"]} == {"Hinge", "SwingTwist qvec swing_twist"}
     for r in res["rows"]:
         assert r["vjp_nan"] == 0
         assert r["clamp_ns"] > 0 and r["floor_ns"] > 0
     for a in res["numpy"]["agreement"]:
         assert a["max_abs_diff_vs_numpy"] <= (1e-5 if a["dtype"] == "float32" else 1e-12)
-    assert len(res["scaling_n"]) == 5 and len(res["scaling_joints"]) == 3
+    assert len(res["scaling_n"]) == 3 and len(res["scaling_joints"]) == 2

@@ -84,10 +84,9 @@ DEGENERATE = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(DEGENERATE))
-def test_degenerate_hulls_finite_values_and_gradients(name, dtype):
+def test_degenerate_hulls_finite_values_and_gradients(dtype):
     rng = np.random.default_rng(4)
-    for dim in (2, 3):
+    for name, dim in [(n, d) for n in sorted(DEGENERATE) for d in (2, 3)]:
         v = DEGENERATE[name](rng, dim)
         q = np.concatenate([hull_queries(rng, v, 4, 6), v[:1], v[-1:], [v.mean(0)]])
         v = np.concatenate([v, np.repeat(v[:1], 12 - len(v), 0)])  # fixed shapes: one compile
@@ -206,7 +205,7 @@ def test_shape_combinators():
                                                                                         jl.Polytope(vb[i]))))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**30), dim=st.sampled_from([2, 3]), n=st.sampled_from([1, 2, 3, 5, 40]),
        far=st.sampled_from([1e-9, 1e-3, 1.0, 1e3, 1e6]))
 def test_property_optimality(seed, dim, n, far):

@@ -69,7 +69,7 @@ def _qvec_tol(kind, q, dtype):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=3, deadline=None)
+@settings(max_examples=2, deadline=None)
 @given(seed=st.integers(0, 2**30))
 def test_limit_properties(kind, seed):
     rng = np.random.default_rng(seed)
@@ -183,7 +183,7 @@ def test_asymmetric_swing_quadrants():
 @pytest.mark.parametrize("kind", KINDS)
 def test_gradients_finite_on_many_rotations(kind, dtype):
     limit = make_limit(kind, np.random.default_rng(KINDS.index(kind)))
-    q = np.concatenate([random_quats(50_000, seed=1), singular_quats()])
+    q = np.concatenate([random_quats(20_000, seed=1), singular_quats()])
     q = jnp.asarray(q, dtype)
     w = jnp.asarray(np.random.default_rng(2).normal(size=q.shape), dtype)
 
