@@ -68,22 +68,16 @@ def _qvec_tol(kind, q, dtype):
     return base + 4 * np.minimum(np.sqrt(8 * eps), 8 * eps / np.maximum(w, 1e-300))
 
 
-@pytest.mark.parametrize("kind", KINDS)
-@settings(max_examples=2, deadline=None)
-@given(seed=st.integers(0, 2**30))
-def test_limit_properties(kind, seed):
-    rng = np.random.default_rng(seed)
-    limit = make_limit(kind, rng)
+def _check_properties(kind, limit, seed):
     for dtype in (np.float32, np.float64):
         q = _rotations(limit, 600, seed % 1000, dtype)
         c = clamp(limit, q)
         tol = _qvec_tol(kind, c, dtype)
         assert np.all(np.isfinite(np.asarray(c)))
         assert np.all(np.asarray(c[:, 0]) >= 0)
-        # contains(clamp(q)), violation(clamp(q)) == 0 (to rounding)
+        # contains(clamp(q)) (default atol), violation(clamp(q)) == 0 (to rounding)
         assert np.all(np.asarray(viol(limit, c)) <= tol)
-        assert bool(_padded(_CONTAINS, limit, c).all())  # default atol
-        assert bool(_padded(_CONTAINS, limit, c, jnp.asarray(tol, dtype)).all())
+        assert bool(_padded(_CONTAINS, limit, c).all())
         # idempotent; inside unchanged (up to sign)
         assert np.all(quat_close_up_to_sign(clamp(limit, c), c) <= tol)
         # q and -q give the same result
@@ -94,6 +88,20 @@ def test_limit_properties(kind, seed):
         # violation > 0 wherever the clamp moved q
         moved = quat_close_up_to_sign(c, q) > 10 * tol
         assert np.all(v[moved] > 0)
+
+
+@pytest.mark.parametrize("kind", [k for k in KINDS if "hull" not in k])
+@settings(max_examples=2, deadline=None)
+@given(seed=st.integers(0, 2**30))
+def test_limit_properties(kind, seed):
+    _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
+
+
+@pytest.mark.parametrize("seed", [2, 5])  # 3 points (a flat hull) and 32
+@pytest.mark.parametrize("kind", ["hull", "swinghull"])
+def test_hull_limit_properties(kind, seed):
+    # GJK limits compile slowly: fixed seeds instead of hypothesis draws (one point: tests/test_gjk.py)
+    _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
 
 
 @pytest.mark.parametrize("kind", [k for k in KINDS if "hull" not in k])  # a polytope cannot hold the ball
