@@ -183,7 +183,7 @@ def main(argv=None):
         rows, it = accuracy(n_hulls, dim)
         acc += rows
         its[dim] = it
-    ell = ellipsoid_check(200 if args.quick else 5000, 1 if args.quick else 8)
+    ell = [] if args.quick else ellipsoid_check(5000, 8)  # quick: tests/test_gjk.py checks this route
     thr = throughput(200 if args.quick else 100_000)
 
     print(f"\nGJK vs NNLS reference, {n_hulls} hulls per dim, 9 queries each (errors / scale)")

@@ -38,8 +38,6 @@ def test_bench_convex_quick():
         assert r["finite"]
         assert r["max_dist_err"] <= (1e-5 if r["dtype"] == "float32" else 1e-9)
         assert r["at_cap"] == 0
-    for r in res["ellipsoid"]:
-        assert r["max_point_err"] <= (3e-5 if r["dtype"] == "float32" else 1e-6)
     assert all(r["fwd_ns_per_query"] > 0 for r in res["throughput"])
     assert os.path.exists(os.path.join(bench_convex.RESULTS, "bench_convex_quick.json"))
 

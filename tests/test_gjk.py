@@ -201,8 +201,7 @@ def test_shape_combinators():
     vb = jnp.asarray(rng.normal(size=(4, 10, 3)))
     out = jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv)))(vb, jnp.asarray(q[:4]))
     for i in range(4):
-        np.testing.assert_array_equal(np.asarray(out[i]), np.asarray(jl.project_convex(jnp.asarray(q[i]),
-                                                                                        jl.Polytope(vb[i]))))
+        np.testing.assert_array_equal(np.asarray(out[i]), np.asarray(_proj(jnp.asarray(q[i]), vb[i])))
 
 
 @settings(max_examples=15, deadline=None)
