@@ -265,10 +265,10 @@ def test_bad_input_errors():
 def test_zero_nonfinite_and_nonunit(kind):
     lim = make_limit(kind, np.random.default_rng(3))
     bad = jnp.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
-    assert np.all(np.isnan(np.asarray(lim.clamp(bad))))
+    assert np.all(np.isnan(np.asarray(_CLAMP(lim, bad))))
     q = jnp.asarray(random_quats(50, seed=4))
     # rounding of the normalization moves w by eps; qvec-based limits rebuild w to sqrt(eps)
-    assert quat_close_up_to_sign(lim.clamp(3.0 * q), lim.clamp(q)).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
+    assert quat_close_up_to_sign(_CLAMP(lim, 3.0 * q), _CLAMP(lim, q)).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
 
 
 def test_batched_limits_and_jit_spellings():
