@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import jax
@@ -36,6 +35,7 @@ import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
 from experiments.problems import random_quats  # noqa: E402
+from experiments.timing import best_time, progress  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 D = np.deg2rad
@@ -56,19 +56,6 @@ def limits() -> dict[str, jl.JointLimit]:
     out["ConvexHull (32)"] = jl.ConvexHull(pts)
     out["SwingHull (32)"] = jl.SwingHull(D((-60, 90)), pts)
     return out
-
-
-def _progress(msg):
-    print(f"  .. {msg}", file=sys.stderr, flush=True)
-
-
-def _best(fn, *args, reps):
-    best = np.inf
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _reps(n):
@@ -100,9 +87,9 @@ def measure(name, lim, n, dtype):
     floor = jax.jit(floor_fn)
     jax.block_until_ready((clamp(lim, q), vjp(lim, q, ct), floor(q)))
     r = _reps(n)
-    t_f = _best(floor, q, reps=r)
-    t_c = _best(clamp, lim, q, reps=r)
-    t_v = _best(vjp, lim, q, ct, reps=r)
+    t_f = best_time(floor, q, reps=r, warm=False)
+    t_c = best_time(clamp, lim, q, reps=r, warm=False)
+    t_v = best_time(vjp, lim, q, ct, reps=r, warm=False)
     g = np.asarray(vjp(lim, q, ct)[1])
     row = {"limit": name, "dtype": np.dtype(dtype).name, "n": n, "floor_ns": t_f / n * 1e9,
            "clamp_ns": t_c / n * 1e9, "vjp_ns": t_v / n * 1e9, "clamp_over_floor": t_c / t_f,
@@ -207,8 +194,9 @@ def scaling(sizes, joints, dtype=np.float32):
         q = _data(n, dtype)
         jax.block_until_ready((clamp(lim, q), floor(q)))
         r = _reps(n)
-        by_n.append({"n": n, "clamp_s": _best(clamp, lim, q, reps=r), "floor_s": _best(floor, q, reps=r)})
-        _progress(f"scaling n={n}")
+        t_c = best_time(clamp, lim, q, reps=r, warm=False)
+        by_n.append({"n": n, "clamp_s": t_c, "floor_s": best_time(floor, q, reps=r, warm=False)})
+        progress(f"scaling n={n}")
     by_j = []
     n_rot = sizes[-2] if len(sizes) > 1 else sizes[0]
     for j in joints:
@@ -217,7 +205,7 @@ def scaling(sizes, joints, dtype=np.float32):
                               rng.uniform(0.2, 2.0, (j, 2)))
         q = _data(max(1, n_rot // j) * j, dtype).reshape(-1, j, 4)
         jax.block_until_ready(clamp(lim_j, q))
-        t = _best(clamp, lim_j, q, reps=_reps(q.shape[0] * j))
+        t = best_time(clamp, lim_j, q, reps=_reps(q.shape[0] * j), warm=False)
         m = q.shape[0] * j
         by_j.append({"joints": j, "rotations": m, "clamp_s": t, "ns_per_rotation": t / m * 1e9})
     return by_n, by_j
@@ -238,7 +226,7 @@ def main(argv=None):
             for n in sizes:
                 rows.append(measure(name, lim, n, dtype))
             lat.append(compile_and_latency(name, lim, dtype))
-            _progress(f"{name} {np.dtype(dtype).name}")
+            progress(f"{name} {np.dtype(dtype).name}")
     base = numpy_baseline(1000 if quick else 1_000_000)
     by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
                          [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])

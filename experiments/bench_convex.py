@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
-import time
 
 import jax
 
@@ -29,14 +27,11 @@ import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
 from experiments.problems import HULL_KINDS, hull_closest_reference, hull_queries, random_hull  # noqa: E402
+from experiments.timing import best_time, progress  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 N_MAX = 64
 DEGENERATE = ("coincident", "collinear", "coplanar")
-
-
-def _progress(msg):
-    print(f"  .. {msg}", file=sys.stderr, flush=True)
 
 
 def make_problems(n_hulls: int, dim: int, seed: int):
@@ -59,7 +54,7 @@ def make_problems(n_hulls: int, dim: int, seed: int):
         refs.append(np.stack([c for c, _ in r]))
         bounds.append(np.array([b for _, b in r]))
         if (h + 1) % max(1, n_hulls // 10) == 0:
-            _progress(f"reference dim={dim}: {h + 1}/{n_hulls} hulls")
+            progress(f"reference dim={dim}: {h + 1}/{n_hulls} hulls")
     qtype = np.array(["inside"] * n_in + ["outside"] * n_out + ["on"] * n_out)
     return np.stack(verts), np.stack(queries), np.array(kinds), qtype, np.stack(refs), np.stack(bounds)
 
@@ -80,7 +75,7 @@ def accuracy(n_hulls: int, dim: int, seed: int = 0):
         v = verts.astype(dtype).astype(np.float64)
         q = queries.astype(dtype).astype(np.float64)
         if dtype == np.float32:
-            _progress(f"float32 reference dim={dim}")
+            progress(f"float32 reference dim={dim}")
             ref = np.empty_like(refs)
             bnd = np.empty_like(bounds)
             for h in range(n_hulls):
@@ -114,7 +109,7 @@ def accuracy(n_hulls: int, dim: int, seed: int = 0):
                     "not_converged": int((~np.asarray(info.converged)[m]).sum()),
                     "finite": finite,
                 })
-        _progress(f"gjk dim={dim} {np.dtype(dtype).name}: done")
+        progress(f"gjk dim={dim} {np.dtype(dtype).name}: done")
     return rows, it
 
 
@@ -148,16 +143,6 @@ def ellipsoid_check(n: int, n_shapes: int, seed: int = 1):
     return rows
 
 
-def _time(fn, *args, reps=5):
-    jax.block_until_ready(fn(*args))
-    best = np.inf
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def throughput(n: int, n_verts: int = 32, seed: int = 2):
     rng = np.random.default_rng(seed)
     rows = []
@@ -167,7 +152,7 @@ def throughput(n: int, n_verts: int = 32, seed: int = 2):
         vj, qj = jnp.asarray(v, dtype), jnp.asarray(q, dtype)
         fwd = jax.jit(lambda x, vv: jl.project_convex(x, jl.Polytope(vv)))
         grad = jax.jit(jax.grad(lambda x, vv: jnp.sum(jl.project_convex(x, jl.Polytope(vv)) ** 2), argnums=(0, 1)))
-        tf, tg = _time(fwd, qj, vj), _time(grad, qj, vj)
+        tf, tg = best_time(fwd, qj, vj), best_time(grad, qj, vj)
         rows.append({"dtype": np.dtype(dtype).name, "queries": n, "vertices": n_verts,
                      "fwd_ns_per_query": tf / n * 1e9, "fwd_vjp_ns_per_query": tg / n * 1e9})
     return rows

@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
-import time
 
 import jax
 
@@ -23,23 +21,9 @@ import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
 from experiments.problems import degenerate_set, hard_set, project_bisection, well_set  # noqa: E402
+from experiments.timing import best_time, progress  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
-
-
-def _time(fn, *args, reps=5):
-    out = fn(*args)
-    jax.block_until_ready(out)
-    best = np.inf
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def _progress(msg):
-    print(f"  .. {msg}", file=sys.stderr, flush=True)
 
 
 def accuracy(dim, dtype, n, seed=0, quick=False):
@@ -47,7 +31,7 @@ def accuracy(dim, dtype, n, seed=0, quick=False):
     sets = [hard_set(n, dim, seed), well_set(n // 4, dim, seed + 1), degenerate_set(dim, dtype)]
     p = np.concatenate([s[0] for s in sets]).astype(dtype).astype(np.float64)
     r = np.concatenate([s[1] for s in sets]).astype(dtype).astype(np.float64)
-    _progress(f"bisection reference dim={dim} {np.dtype(dtype).name} n={len(p)}")
+    progress(f"bisection reference dim={dim} {np.dtype(dtype).name} n={len(p)}")
     ref = project_bisection(p, r)
     pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
     per_steps = {}
@@ -95,13 +79,13 @@ def timing(dim, dtype, n, seed=0):
     proj = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
     fwd = jax.jit(proj)
     vjp = jax.jit(lambda a, b: jax.vjp(proj, a, b)[1](w))
-    out = {"ns_fwd": _time(fwd, pj, rj) / n * 1e9, "ns_fwd_vjp": _time(vjp, pj, rj) / n * 1e9}
+    out = {"ns_fwd": best_time(fwd, pj, rj) / n * 1e9, "ns_fwd_vjp": best_time(vjp, pj, rj) / n * 1e9}
     # optimistix: one example at a time, vmapped (its while loop runs to the slowest lane)
     m = min(n, 100_000)
     ox = jax.jit(jax.vmap(jl.project_optimistix))
     ox_vjp = jax.jit(lambda a, b: jax.vjp(lambda a_, b_: jax.vmap(jl.project_optimistix)(a_, b_)[0], a, b)[1](w[:m]))
-    out["optx_ns_fwd"] = _time(ox, pj[:m], rj[:m], reps=2) / m * 1e9
-    out["optx_ns_fwd_vjp"] = _time(ox_vjp, pj[:m], rj[:m], reps=2) / m * 1e9
+    out["optx_ns_fwd"] = best_time(ox, pj[:m], rj[:m], reps=2) / m * 1e9
+    out["optx_ns_fwd_vjp"] = best_time(ox_vjp, pj[:m], rj[:m], reps=2) / m * 1e9
     steps = np.asarray(ox(pj[:m], rj[:m])[1])
     out["optx_steps_mean"] = float(steps.mean())
     out["optx_steps_max"] = int(steps.max())
@@ -120,7 +104,7 @@ def main(argv=None):
         for dtype in (np.float32, np.float64):
             row = {"dim": dim, "dtype": np.dtype(dtype).name}
             row.update(accuracy(dim, dtype, n_acc, quick=args.quick))
-            _progress(f"timing dim={dim} {row['dtype']}")
+            progress(f"timing dim={dim} {row['dtype']}")
             row.update(timing(dim, dtype, n_time))
             results["rows"].append(row)
     hdr = (f"{'dim':>3} {'dtype':>7} {'N':>8} {'max err/r':>10} {'F(c)':>9} {'steps':>5} "
