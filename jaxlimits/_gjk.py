@@ -235,7 +235,7 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         return one[None], pts[0], jnp.array(True)
     y0 = pts[0]
     es = [p - y0 for p in pts[1:]]
-    facet_normal = None
+    facet_normal = edge_x = None
     if m == 2:
         ee = jnp.dot(es[0], es[0])
         ok = ee > eps**2 * (jnp.dot(pts[0], pts[0]) + jnp.dot(pts[1], pts[1]))
@@ -243,6 +243,11 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         lam = jnp.stack([jnp.dot(pts[1], es[0]), -jnp.dot(y0, es[0])]) / den
         if d == 2:
             facet_normal = jnp.stack([-es[0][1], es[0][0]]), den
+        else:
+            # the closest point of the line, y0 − e (y0·e)/|e|², as e × (y0 × e)/|e|²: exactly
+            # orthogonal to e up to eps·|x|. The sum Σ λ_i y_i errs by eps·|y| along e, and on a
+            # long edge that tilt makes the next support pick the edge's own end (GJK stops early).
+            edge_x = jnp.cross(es[0], jnp.cross(y0, es[0])) / den
     elif m == 3 and d == 3:
         n = jnp.cross(es[0], es[1])
         nn = jnp.dot(n, n)
@@ -284,6 +289,8 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         # direction of a small x and leaves GJK stuck on a wrong, nearly parallel facet.
         n, nn = facet_normal
         x = n * (jnp.dot(n, y0) / nn)
+    elif edge_x is not None:
+        x = edge_x
     else:
         x = sum(lam[i] * pts[i] for i in range(m))
     return lam, x, ok
