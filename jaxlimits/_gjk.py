@@ -10,15 +10,18 @@ conv(W) − p closest to the origin; add w = s(−v); stop when the duality gap
 is at the rounding level (``g <= 16·eps·|v|·S``, S the magnitude of the points involved) or no
 progress is made, or at ``max_iters``. A while loop with a fixed cap: nothing spins on NaN.
 
-Sub-distance step (closest point of a simplex to the origin): every non-empty subset of the
-simplex's slots (7 in 2D, 15 in 3D) is solved in closed form by signed volumes — barycentric
+Sub-distance step (closest point of a simplex to the origin): every face of the simplex that
+contains the newest support point w (4 in 2D, 8 in 3D; when progress is possible the new closest
+point's face contains w) is solved in closed form by signed volumes — barycentric
 coordinates as ratios of signed areas / volumes, each a cross / triple product of edge vectors
 (differences first, no Gram matrix, so thin and needle-like simplices keep their relative
 accuracy), a facet's point along its normal — and the closest of the subsets
 whose coordinates are all >= 0 (and whose volume is not zero to rounding) is taken. The closest
 point of conv(W) lies in the relative interior of one face, whose affine projection is then
 valid, and every valid candidate is a point of conv(W); so the minimum is the answer, with no
-Johnson sign conditions to get wrong on degenerate simplices. Singletons are always valid.
+Johnson sign conditions to get wrong on degenerate simplices. {w} is always valid; without
+progress the previous simplex is kept. The simplex is stored compacted, its face's points first
+(the newest in slot 0), so its size says which face carries the closest point.
 
 Gradients (nothing is differentiated through the loop):
 
@@ -217,8 +220,14 @@ class AffineShape(ConvexShape):
 
 
 def _subsets(k: int) -> list[tuple[int, ...]]:
-    """Non-empty subsets of k slots, by size (ties in the argmin prefer the smaller face)."""
-    return [s for m in range(1, k + 1) for s in itertools.combinations(range(k), m)]
+    """Subsets of k slots that contain slot 0 (the newest support point), by size (ties in the
+    argmin prefer the smaller face): 4 in 2D, 8 in 3D."""
+    return [(0,) + s for m in range(k) for s in itertools.combinations(range(1, k), m)]
+
+
+def _compaction(k: int) -> np.ndarray:
+    """For each subset of :func:`_subsets`: the slot order that puts its points first."""
+    return np.array([list(s) + [i for i in range(k) if i not in s] for s in _subsets(k)])
 
 
 def _cross2(a, b):
@@ -296,33 +305,54 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
     return lam, x, ok
 
 
-def _all_subsets(y: Array) -> tuple[Array, Array, Array]:
-    """For every subset: coordinates scattered to the k slots ``(n_sub, k)``, point ``(n_sub, d)``,
-    resolvable ``(n_sub,)``."""
+def _all_subsets(y: Array, subsets: list[tuple[int, ...]]) -> tuple[Array, Array, Array]:
+    """For each subset: coordinates over its points ``(n_sub, k)`` (zero-padded, in the subset's
+    order), point ``(n_sub, d)``, valid ``(n_sub,)`` (resolvable, coordinates >= 0)."""
     k = y.shape[0]
     eps = _eps(y.dtype)
     lams, xs, oks = [], [], []
-    for idx in _subsets(k):
+    zero = jnp.zeros((), y.dtype)
+    for idx in subsets:
         lam, x, ok = _subset_closest(y, idx, eps)
-        zero = jnp.zeros((), y.dtype)
-        full = jnp.stack([lam[idx.index(i)] if i in idx else zero for i in range(k)])  # no scatter: slow on CPU
-        lams.append(full)
+        lams.append(jnp.concatenate([lam, jnp.broadcast_to(zero, (k - len(idx),))]))
         xs.append(x)
         oks.append(ok & jnp.all(lam >= 0))
     return jnp.stack(lams), jnp.stack(xs), jnp.stack(oks)
 
 
-_SUBSET_MASKS = {k: np.array([[i in s for i in range(k)] for s in _subsets(k)]) for k in (3, 4)}
+def _select(table: np.ndarray, i: Array) -> Array:
+    """``table[i]`` for a small constant table and a traced index, by selects (no gather)."""
+    out = jnp.asarray(table[0])
+    for j in range(1, len(table)):
+        out = jnp.where(i == j, jnp.asarray(table[j]), out)
+    return out
 
 
-def _sub_distance(y: Array, active: Array) -> tuple[Array, Array, Array]:
-    """Closest point of conv(y[active]) to the origin: (subset index, coordinates (k,), point)."""
-    masks = jnp.asarray(_SUBSET_MASKS[y.shape[0]])
-    lams, xs, oks = _all_subsets(y)
-    usable = oks & jnp.all(active[None, :] | ~masks, axis=1)
+def _permute(a: Array, order: Array) -> Array:
+    """``a[order]`` along axis 0 for a short traced ``order``, by selects (no gather)."""
+    rows = []
+    for t in range(a.shape[0]):
+        r = a[0]
+        for j in range(1, a.shape[0]):
+            r = jnp.where(order[t] == j, a[j], r)
+        rows.append(r)
+    return jnp.stack(rows)
+
+
+def _sub_distance(y: Array, size: Array) -> tuple[Array, Array, Array]:
+    """Closest point to the origin of conv(y[:size]) over the faces that contain y[0] (the new
+    support point; the others' faces were searched before). Returns (subset index into
+    :func:`_subsets`, its coordinates ``(k,)`` in the subset's order, point)."""
+    subsets = _subsets(y.shape[0])
+    lams, xs, oks = _all_subsets(y, subsets)
+    usable = oks & (jnp.asarray([max(s) for s in subsets]) < size)
     d2 = jnp.where(usable, jnp.sum(xs * xs, -1), jnp.inf)
     sel = jnp.argmin(d2)
-    return sel, lams[sel], xs[sel]
+    return sel, _select_rows(lams, sel), _select_rows(xs, sel)
+
+
+def _select_rows(a: Array, i: Array) -> Array:
+    return jnp.sum(jnp.where((jnp.arange(a.shape[0]) == i)[:, None], a, 0), 0)
 
 
 # ----------------------------------------------------------------------------- GJK loop
@@ -344,61 +374,64 @@ class GJKInfo(NamedTuple):
 
 
 def _gjk(p: Array, shape: ConvexShape, max_iters: int):
-    """GJK on C − p. Returns (directions (k, d), selected subset, inside, iterations, converged)."""
+    """GJK on C − p. The simplex is kept compacted: its ``size`` points in slots 0.., the newest
+    first. Returns (directions (k, d) whose supports are the simplex, size, inside, iterations,
+    converged, v = closest point − p)."""
     d = p.shape[-1]
     k = d + 1
     dtype = p.dtype
     tol = 16 * _eps(dtype)
+    order_table = _compaction(k)
+    size_table = np.array([len(s) for s in _subsets(k)])
     u0 = jnp.zeros((d,), dtype).at[0].set(1)
     w0 = shape.support(u0)
     dirs = jnp.zeros((k, d), dtype).at[0].set(u0)
     pts = jnp.zeros((k, d), dtype).at[0].set(w0)
-    active = jnp.zeros((k,), bool).at[0].set(True)
     v = w0 - p
     lam0 = jnp.zeros((k,), dtype).at[0].set(1)
-    # state: dirs, pts, active, sel, lam, v, it, done, inside
-    init = (dirs, pts, active, jnp.array(0), lam0, v, jnp.array(0), jnp.array(False), jnp.array(False))
+    # state: dirs, pts, size, lam, v, it, done, inside
+    init = (dirs, pts, jnp.array(1), lam0, v, jnp.array(0), jnp.array(False), jnp.array(False))
 
     def cond(st):
-        return (~st[7]) & (st[6] < max_iters)
+        return (~st[6]) & (st[5] < max_iters)
 
     def body(st):
-        dirs, pts, active, sel, lam, v, it, _, _ = st
+        dirs, pts, size, lam, v, it, _, _ = st
         u = -v
         w = shape.support(u)
         x = lam @ pts  # the current closest point in the shape's coordinates
         vv = jnp.dot(v, v)
         nv = jnp.sqrt(vv)
-        size = jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(w)))
-        inside = nv <= tol * jnp.maximum(size, jnp.max(jnp.abs(p)))
+        mag = jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(w)))
+        inside = nv <= tol * jnp.maximum(mag, jnp.max(jnp.abs(p)))
         # duality gap from the shape-side difference x − w (its rounding is eps·|shape|, not
         # eps·|p|: far queries keep their resolution)
         gap = jnp.dot(v, x - w)
         finite = jnp.isfinite(gap)
-        stop = inside | (gap <= tol * nv * size) | ~finite
-        slot = jnp.argmin(active.astype(jnp.int32))  # a free slot exists unless the simplex is full (then inside)
-        n_dirs = dirs.at[slot].set(u)
-        n_pts = pts.at[slot].set(w)
-        n_active = active.at[slot].set(True)
-        n_sel, n_lam, n_v = _sub_distance(n_pts - p, n_active)
+        stop = inside | (gap <= tol * nv * mag) | ~finite
+        # the new point in front; the simplex is not full here (a full one contains p: inside)
+        n_dirs = jnp.concatenate([u[None], dirs[:-1]])
+        n_pts = jnp.concatenate([w[None], pts[:-1]])
+        n_sel, n_lam, n_v = _sub_distance(n_pts - p, jnp.minimum(size + 1, k))
+        order = _select(order_table, n_sel)
         progress = jnp.dot(n_v, n_v) < vv
         done = stop | ~progress
         keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
-        masks = jnp.asarray(_SUBSET_MASKS[k])
         return (
-            keep(n_dirs, dirs), keep(n_pts, pts), keep(masks[n_sel] & n_active, active), keep(n_sel, sel),
-            keep(n_lam, lam), keep(n_v, v), it + (~stop).astype(it.dtype), done, inside,
+            keep(_permute(n_dirs, order), dirs), keep(_permute(n_pts, order), pts),
+            keep(_select(size_table, n_sel), size), keep(n_lam, lam), keep(n_v, v),
+            it + (~stop).astype(it.dtype), done, inside,
         )
 
-    dirs, _, _, sel, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
-    return dirs, sel, inside, it, done, v
+    dirs, _, size, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
+    return dirs, size, inside, it, done, v
 
 
 def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
     """One query ``p (d,)``: (closest point, iterations, converged, distance, support size)."""
     shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
     p_sg = jax.lax.stop_gradient(p)
-    dirs, sel, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
+    dirs, size, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
     c_val = p_sg + v
     if shape.smooth:
         # c = s(p − c). GJK converges only linearly on curved sets; finish with Newton steps on
@@ -422,15 +455,16 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
         c = jnp.where(resid(jax.lax.stop_gradient(c2)) < resid(c1), c2, c1 + (c2 - jax.lax.stop_gradient(c2)))
         v = jax.lax.stop_gradient(c) - p_sg
     else:
-        # the active face's points with the live shape and query: exact derivative of the projection
-        pts = jax.vmap(shape.support)(dirs)
-        k = dirs.shape[0]
-        _, xs, _ = _all_subsets(pts - p)
-        x = jnp.sum(jnp.where(jnp.arange(len(_subsets(k)))[:, None] == sel, xs, 0), 0)
+        # the active face (the simplex's first `size` points) with the live shape and query:
+        # exact derivative of the projection
+        y = jax.vmap(shape.support)(dirs) - p
+        eps = _eps(p.dtype)
+        xs = jnp.stack([_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, dirs.shape[0] + 1)])
+        x = _select_rows(xs, size - 1)
         c = c_val + (p + x - jax.lax.stop_gradient(p + x))
     c = jnp.where(inside, p, c)
     dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
-    size = jnp.where(inside, p.shape[-1] + 1, jnp.asarray(_SUBSET_MASKS[dirs.shape[0]].sum(1))[sel])
+    size = jnp.where(inside, p.shape[-1] + 1, size)
     return c, it, conv, dist, size
 
 
