@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._quaternion import _as_float, _eps
+from ._quaternion import _as_float, _eps, _rsqrt
 
 __all__ = [
     "ConvexShape",
@@ -149,7 +149,7 @@ class EllipsoidShape(ConvexShape):
         ru = self.radii * u
         n2 = jnp.sum(ru * ru)
         pos = n2 > 0
-        scale = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, n2, 1)), 0)
+        scale = jnp.where(pos, _rsqrt(jnp.where(pos, n2, 1)), 0)
         return self.centre + self.radii * ru * scale
 
     @property
@@ -244,7 +244,7 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         return one[None], pts[0], jnp.array(True)
     y0 = pts[0]
     es = [p - y0 for p in pts[1:]]
-    facet_normal = edge_x = None
+    facet_normal = None
     if m == 2:
         ee = jnp.dot(es[0], es[0])
         ok = ee > eps**2 * (jnp.dot(pts[0], pts[0]) + jnp.dot(pts[1], pts[1]))
@@ -252,11 +252,6 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         lam = jnp.stack([jnp.dot(pts[1], es[0]), -jnp.dot(y0, es[0])]) / den
         if d == 2:
             facet_normal = jnp.stack([-es[0][1], es[0][0]]), den
-        else:
-            # the closest point of the line, y0 − e (y0·e)/|e|², as e × (y0 × e)/|e|²: exactly
-            # orthogonal to e up to eps·|x|. The sum Σ λ_i y_i errs by eps·|y| along e, and on a
-            # long edge that tilt makes the next support pick the edge's own end (GJK stops early).
-            edge_x = jnp.cross(es[0], jnp.cross(y0, es[0])) / den
     elif m == 3 and d == 3:
         n = jnp.cross(es[0], es[1])
         nn = jnp.dot(n, n)
@@ -293,13 +288,19 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         # (Σ λ_i y_i would carry the coordinates' rounding times |y|)
         x = jnp.zeros_like(y0)
     elif facet_normal is not None:
-        # a facet (edge in 2D, triangle in 3D): x = n (n·y0)/|n|² along the accurately computed
-        # normal. Σ λ_i y_i has the same value but an absolute error eps·|y|, which swamps the
-        # direction of a small x and leaves GJK stuck on a wrong, nearly parallel facet.
+        # a facet (edge in 2D, triangle in 3D): along its normal n, x = n (n·x̃)/|n|², with the
+        # affine x̃ = y0 + Σ λ_i e_i. Σ λ_i y_i has an absolute error eps·|y| (and Σ λ_i ≠ 1 by
+        # rounding scales it radially), which swamps a small x's direction and leaves GJK stuck on
+        # a wrong, nearly parallel facet. n·y0 has the same value, but n's direction error on a
+        # thin facet times |y0|, while in n·x̃ it multiplies only |x̃| ≈ dist.
         n, nn = facet_normal
-        x = n * (jnp.dot(n, y0) / nn)
-    elif edge_x is not None:
-        x = edge_x
+        xt = y0 + sum(lam[i] * es[i - 1] for i in range(1, m))
+        x = n * (jnp.dot(n, xt) / nn)
+    elif m == 2:  # a 3D edge
+        # y0 − e (y0·e)/|e|² as e × (y0 × e)/|e|²: orthogonal to e up to eps·|x|. Σ λ_i y_i errs
+        # by eps·|y| along e, and on a long edge that tilt makes the next support pick the edge's
+        # own end (GJK stops early on needle-like hulls).
+        x = jnp.cross(es[0], jnp.cross(y0, es[0])) / den
     else:
         x = sum(lam[i] * pts[i] for i in range(m))
     return lam, x, ok
@@ -404,9 +405,12 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         nv = jnp.sqrt(vv)
         mag = jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(w)))
         inside = nv <= tol * jnp.maximum(mag, jnp.max(jnp.abs(p)))
-        # duality gap from the shape-side difference x − w (its rounding is eps·|shape|, not
-        # eps·|p|: far queries keep their resolution)
-        gap = jnp.dot(v, x - w)
+        # duality gap v·(x − w), with x − w = (y_0 − w) + Σ λ_i (y_i − y_0) from shape-side
+        # differences: its rounding is eps·|shape|, not eps·|p| (far queries keep their
+        # resolution), and the coordinates' errors move x along the face, orthogonal to v
+        # (Σ λ_i y_i − w would carry (Σ λ_i − 1)·w, which on thin faces stops GJK early)
+        xw = pts[0] - w + lam[1:] @ (pts[1:] - pts[0])
+        gap = jnp.dot(v, xw)
         finite = jnp.isfinite(gap)
         stop = inside | (gap <= tol * nv * mag) | ~finite
         # the new point in front; the simplex is not full here (a full one contains p: inside)

@@ -42,6 +42,7 @@ from ._maps import (
 )
 from ._projection import project_ellipse, project_ellipsoid
 from ._quaternion import (
+    _rsqrt,
     _eps,
     _quat,
     _safe_atan2,
@@ -516,7 +517,7 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
 def _vec_to_quat_onto_ball(v: Array) -> Array:
     n2 = _sum_last(v * v, keepdims=True)
     big = n2 > 1
-    v = jnp.where(big, v * jax.lax.rsqrt(jnp.where(big, n2, 1)), v)
+    v = jnp.where(big, v * _rsqrt(jnp.where(big, n2, 1)), v)
     return qvec_to_quat(v)
 
 
@@ -559,7 +560,7 @@ def _hull_points(points, name: str, dim: int, bound: float) -> Array:
         if np.any(n > bound * (1 + 1e-6)):
             raise ValueError(f"{name} must have norm <= {bound:.6g} (inside the space), got max {n.max():.6g}")
     n2 = jnp.sum(a * a, -1, keepdims=True)
-    return jnp.where(n2 > bound**2, a * (bound * jax.lax.rsqrt(jnp.where(n2 > bound**2, n2, 1))), a)
+    return jnp.where(n2 > bound**2, a * (bound * _rsqrt(jnp.where(n2 > bound**2, n2, 1))), a)
 
 
 class ConvexHull(JointLimit):

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._quaternion import _as_float
+from ._quaternion import _as_float, _rsqrt
 
 __all__ = [
     "project_ellipse",
@@ -95,14 +95,14 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
         si = sum(a[i] for i in sub)
         valid = si > tiny
         si_s = jnp.where(valid, si, 1)
-        g = jax.lax.rsqrt(si_s)
+        g = _rsqrt(si_s)
         dpsi = g * sum(wa[i] for i in sub) / si_s
         if rest:
             om = 1 - sum(a[j] for j in rest)
             ok = om > eps
             valid = valid & ok
             om_s = jnp.where(ok, om, 1)
-            h = jax.lax.rsqrt(om_s)
+            h = _rsqrt(om_s)
             psi = g - h
             dpsi = dpsi + h * sum(wa[j] for j in rest) / om_s
         else:
@@ -176,7 +176,7 @@ def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None, 
     # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
     # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
     sc = sum((ci / ri) ** 2 for ci, ri in zip(c, r))
-    fix = jax.lax.stop_gradient(jnp.where(sc > 1, jax.lax.rsqrt(jnp.where(sc > 1, sc, 1)), 1))
+    fix = jax.lax.stop_gradient(jnp.where(sc > 1, _rsqrt(jnp.where(sc > 1, sc, 1)), 1))
     c = [jnp.where(outside, ci * fix, pi) for ci, pi in zip(c, p)]
     valid = functools.reduce(jnp.logical_and, [ri > 0 for ri in r])
     out = jnp.where(valid[..., None], jnp.stack(c, axis=-1), jnp.nan)
@@ -300,7 +300,7 @@ def project_optimistix(point: ArrayLike, radii: ArrayLike, *, rtol=None, atol=No
     def fn(t, args):
         p_, r_ = args
         s = jnp.sum((r_ * p_ / (r_ * r_ + t)) ** 2)
-        return jax.lax.rsqrt(s) - 1
+        return _rsqrt(s) - 1
 
     sol = optx.root_find(
         fn,

@@ -61,6 +61,13 @@ def _sum_last(x: Array, keepdims: bool = False) -> Array:
     return out[..., None] if keepdims else out
 
 
+def _rsqrt(x: Array) -> Array:
+    """``1 / sqrt(x)`` for x > 0, written ``sqrt(x) / x``. XLA's CPU backend runs ``lax.rsqrt``
+    (which it also makes of ``1 / sqrt(x)``) as a scalar call: 2.6 ns per float32 element against
+    0.2 ns for this form (measured, 8 chained ops on 10^6 elements); two roundings, <= 1 ulp more."""
+    return jnp.sqrt(x) / x
+
+
 def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
 
