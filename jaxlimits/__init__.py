@@ -47,6 +47,7 @@ from ._quaternion import quat_normalize as quat_normalize
 from ._quaternion import quat_rotate as quat_rotate
 from ._quaternion import quat_to_xyzw as quat_to_xyzw
 from ._swing_twist import clamp_angle as clamp_angle
+from ._swing_twist import clamp_half_angle as clamp_half_angle
 from ._swing_twist import swing_twist as swing_twist
 from ._swing_twist import twist_swing as twist_swing
 

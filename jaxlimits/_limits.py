@@ -42,10 +42,9 @@ from ._maps import (
 )
 from ._projection import project_ellipse, project_ellipsoid
 from ._quaternion import (
-    _rsqrt,
     _eps,
     _quat,
-    _safe_atan2,
+    _rsqrt,
     _sum_last,
     quat_angle,
     quat_canonical,
@@ -53,7 +52,7 @@ from ._quaternion import (
     quat_mul,
     quat_normalize,
 )
-from ._swing_twist import _NAMED, _decompose, _twist_parts, _twist_quat, clamp_angle
+from ._swing_twist import _NAMED, _decompose, _twist_parts, _twist_quat, clamp_angle, clamp_half_angle
 
 __all__ = ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "ConvexHull", "SwingHull", "JointLimit"]
 
@@ -193,11 +192,6 @@ def _nan_where_invalid(qn: Array, out: Array) -> Array:
     return jnp.where(jnp.isnan(qn[..., :1]), jnp.nan, out)
 
 
-def _twist_angle(tw: Array, tp: Array) -> Array:
-    """Twist angle in [-π, π] of the normalized twist (tw >= 0 for canonical q)."""
-    return 2 * _safe_atan2(tp, tw)
-
-
 def _project_quadrants(point: Array, radii22: Array) -> Array:
     """Closest point of the convex set made of four quarter-ellipses (radii per half-axis).
 
@@ -287,7 +281,8 @@ class Hinge(JointLimit):
         axis: ``"x"``, ``"y"`` or ``"z"`` (static).
 
     ``clamp(q)``: twist of q about the axis (swing-twist decomposition), its angle in [-π, π]
-    clamped with :func:`clamp_angle` (nearest limit by angle). At the 180° swing singularity the
+    clamped as :func:`clamp_angle` does (nearest limit by angle; computed by
+    :func:`clamp_half_angle` on the half-angle vector). At the 180° swing singularity the
     twist is undefined and taken as the identity.
     """
 
@@ -310,8 +305,8 @@ class Hinge(JointLimit):
     def _clamp(self, q):
         i = _axis_index(self.axis)
         tw, tp, _, _ = _twist_parts(q, i)
-        theta = clamp_angle(_twist_angle(tw, tp), self.lower.astype(q.dtype), self.upper.astype(q.dtype))
-        return _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), i)
+        tw, tp = clamp_half_angle(tw, tp, self.lower.astype(q.dtype), self.upper.astype(q.dtype))
+        return _twist_quat(tw, tp, i)
 
 
 # ----------------------------------------------------------------------------- Euler box
@@ -393,10 +388,8 @@ class _SwingTwistBase(JointLimit):
         s, _ = _decompose(q, axis, swing_first)
         tw, tp, _, _ = _twist_parts(q, axis)
         tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
-        theta = _twist_angle(tw * tw_sign, tp * tw_sign)
         tl = self.twist.astype(dtype)
-        theta = clamp_angle(theta, tl[..., 0], tl[..., 1])
-        twist = _twist_quat(jnp.cos(theta / 2), jnp.sin(theta / 2), axis)
+        twist = _twist_quat(*clamp_half_angle(tw * tw_sign, tp * tw_sign, tl[..., 0], tl[..., 1]), axis)
         u = self._project_swing(_swing_to_space(s, jk, self.space))
         sc = _space_to_swing(u, axis, jk, self.space)
         out = quat_mul(sc, twist) if swing_first else quat_mul(twist, sc)
@@ -484,10 +477,9 @@ class EllipticCylinder(JointLimit):
         dtype = v.dtype
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
-        tl = jnp.sin(self.twist.astype(dtype) / 2)
+        tl, sr = jnp.sin(self.twist.astype(dtype) / 2), jnp.sin(self.swing.astype(dtype) / 2)
         vt = jnp.clip(v[..., axis], tl[..., 0], tl[..., 1])
-        u = _project_quadrants(jnp.stack([v[..., jk[0]], v[..., jk[1]]], -1),
-                               jnp.sin(self.swing.astype(dtype) / 2))
+        u = _project_quadrants(jnp.stack([v[..., jk[0]], v[..., jk[1]]], -1), sr)
         # Keep the twist component; if the two clamps leave the unit ball, shrink the swing
         # part onto it (radially in the swing plane), which stays inside both clamps.
         room = 1 - vt * vt

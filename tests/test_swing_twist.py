@@ -134,3 +134,46 @@ def test_clamp_angle_nearest_by_angle_not_sin():
     assert float(g(0.3)) == 1.0 and float(g(-1.0)) == 0.0
     out = jl.clamp_angle(jnp.linspace(-7, 7, 30, dtype=jnp.float32), jnp.float32(-1), jnp.float32(2))
     assert out.dtype == jnp.float32 and np.all((out >= -1) & (out <= 2))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_clamp_half_angle_matches_clamp_angle(dtype):
+    """The half-angle clamp (no atan2 / mod per rotation) against the angle reference, on random
+    arcs and the special values: θ = ±π, ±π/2, 0, at the ends, arcs touching ±π, empty arcs."""
+    rng = np.random.default_rng(3)
+    n = 20000
+    th = rng.uniform(-np.pi, np.pi, n)
+    lo, hi = np.sort(rng.uniform(-np.pi, np.pi, (2, n)), axis=0)
+    th[:5] = [-np.pi, np.pi, 0.0, np.pi / 2, -np.pi / 2]
+    lo[5:200:3], hi[6:200:3] = -np.pi, np.pi
+    th[200:300], th[300:400] = lo[200:300], hi[300:400]
+    hi[400:500] = lo[400:500]
+    th, lo, hi = (np.asarray(np.asarray(a, dtype), np.float64) for a in (th, lo, hi))
+    ref = np.array([_ref_clamp(*a) for a in zip(th, lo, hi)])
+    d = np.mod(th - lo, 2 * np.pi)
+    tie = np.abs((d - (hi - lo)) - (2 * np.pi - d)) < 1e-5  # equidistant ends: either is right
+    c, s = jax.jit(jl.clamp_half_angle)(*(jnp.asarray(a, dtype) for a in (np.cos(th / 2), np.sin(th / 2), lo, hi)))
+    c, s = np.asarray(c, np.float64), np.asarray(s, np.float64)
+    # the same rotation: (c, s) or (−c, −s) (θ = π vs −π)
+    err = np.minimum(np.hypot(c - np.cos(ref / 2), s - np.sin(ref / 2)),
+                     np.hypot(c + np.cos(ref / 2), s + np.sin(ref / 2)))
+    tol = 1e-12 if dtype == jnp.float64 else 1e-6
+    assert err[~tie].max() <= tol, err[~tie].max()
+    assert tie.sum() < 5 and np.all(c >= -tol)
+    inside = (th >= lo + 1e-5) & (th <= hi - 1e-5)  # (at the ends: either side's rounding)
+    assert np.array_equal(c[inside], np.asarray(np.cos(th / 2), dtype)[inside])
+    assert np.array_equal(s[inside], np.asarray(np.sin(th / 2), dtype)[inside])
+
+
+def test_clamp_half_angle_gradients():
+    """Inside: identity in (c, s), nothing w.r.t. the limits; outside: the limit's (cos, sin)."""
+    lo, hi = -0.4, 1.1
+    f = jax.jacrev(lambda c, s, a, b: jnp.stack(jl.clamp_half_angle(c, s, a, b)), argnums=(0, 1, 2, 3))
+    for th, (dc, ds, dlo, dhi) in [
+        (0.3, ([1, 0], [0, 1], [0, 0], [0, 0])),
+        (2.0, ([0, 0], [0, 0], [0, 0], [-np.sin(hi / 2) / 2, np.cos(hi / 2) / 2])),
+        (-1.5, ([0, 0], [0, 0], [-np.sin(lo / 2) / 2, np.cos(lo / 2) / 2], [0, 0])),
+    ]:
+        jac = f(np.cos(th / 2), np.sin(th / 2), lo, hi)
+        for got, want in zip(jac, (dc, ds, dlo, dhi)):
+            np.testing.assert_allclose(np.asarray(got), want, atol=1e-15)
