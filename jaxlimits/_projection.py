@@ -84,9 +84,11 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
     h = (1 − S_O)^(−1/2); written this way nothing overflows when S_I is tiny.
     """
     n = len(pa)
-    den = [ri * ri + t for ri in r]
-    a = [(ri * pi / di) ** 2 for ri, pi, di in zip(r, pa, den)]
-    wa = [ai / di for ai, di in zip(a, den)]
+    # One divide per axis, then products: on XLA's CPU backend a divide (or sqrt) with several
+    # users ends a fusion and is written out as a full array, so fewer of them is fewer passes.
+    inv = [1 / (ri * ri + t) for ri in r]
+    a = [(ri * pi * di) ** 2 for ri, pi, di in zip(r, pa, inv)]
+    wa = [ai * di for ai, di in zip(a, inv)]
     eps = jnp.finfo(t.dtype).eps
     tiny = jnp.finfo(t.dtype).tiny
     best = jnp.full_like(t, -jnp.inf)
@@ -94,17 +96,15 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
         rest = [j for j in range(n) if j not in sub]
         si = sum(a[i] for i in sub)
         valid = si > tiny
-        si_s = jnp.where(valid, si, 1)
-        g = _rsqrt(si_s)
-        dpsi = g * sum(wa[i] for i in sub) / si_s
+        g = _rsqrt(jnp.where(valid, si, 1))
+        dpsi = sum(wa[i] for i in sub) * g * g * g  # = g·w_I/S_I, left to right: no overflow
         if rest:
             om = 1 - sum(a[j] for j in rest)
             ok = om > eps
             valid = valid & ok
-            om_s = jnp.where(ok, om, 1)
-            h = _rsqrt(om_s)
+            h = _rsqrt(jnp.where(ok, om, 1))
             psi = g - h
-            dpsi = dpsi + h * sum(wa[j] for j in rest) / om_s
+            dpsi = dpsi + sum(wa[j] for j in rest) * h * h * h
         else:
             psi = g - 1
         valid = valid & (dpsi > 0)

@@ -143,7 +143,9 @@ def test_vmap_and_broadcasting(shape):
     assert out.shape == (*shape, 2)
     flat = p.reshape(-1, 2)
     ref = jax.vmap(lambda x: jl.project_ellipse(x, r))(flat)
-    np.testing.assert_array_equal(np.asarray(out).reshape(-1, 2), np.asarray(ref))
+    # the same values up to rounding: XLA fuses (and rounds) differently per shape (eager,
+    # batched, vmapped), so bitwise equality is not something the user gets from XLA
+    np.testing.assert_allclose(np.asarray(out).reshape(-1, 2), np.asarray(ref), rtol=4 * np.finfo(float).eps, atol=0)
 
 
 def test_nan_and_bad_input():
