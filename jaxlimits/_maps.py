@@ -35,7 +35,6 @@ from ._quaternion import (
     _sum_last,
     _vec,
     quat_canonical,
-    quat_mul,
 )
 
 __all__ = [
@@ -287,12 +286,40 @@ def euler_to_quat(angles: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 4
     angles = _vec(angles, "angles")
     half = angles / 2
     c, s = jnp.cos(half), jnp.sin(half)
+    # elementary quaternions as component lists with structural zeros (None), multiplied without
+    # them: half the products of a dense quat_mul, and its reverse mode no longer carries
+    # cotangents for the zeros through stacks and slices (the VJP cost 4.8× the forward)
     elems = []
     for n, ax in enumerate(axes):
-        parts = [c[..., n]] + [s[..., n] if m == ax else jnp.zeros_like(s[..., n]) for m in range(3)]
-        elems.append(jnp.stack(parts, axis=-1))
+        e = [c[..., n], None, None, None]
+        e[1 + ax] = s[..., n]
+        elems.append(e)
     if extrinsic:
-        out = quat_mul(elems[2], quat_mul(elems[1], elems[0]))
+        out = _mul_sparse(elems[2], _mul_sparse(elems[1], elems[0]))
     else:
-        out = quat_mul(elems[0], quat_mul(elems[1], elems[2]))
+        out = _mul_sparse(elems[0], _mul_sparse(elems[1], elems[2]))
+    return jnp.stack([jnp.zeros_like(c[..., 0]) if x is None else x for x in out], axis=-1)
+
+
+# Hamilton product p ⊗ q by component: out[i] = Σ sign · p[a] · q[b]
+_MUL_TERMS = (
+    ((0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)),
+    ((0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)),
+    ((0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)),
+    ((0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)),
+)
+
+
+def _mul_sparse(p: list, q: list) -> list:
+    """Hamilton product of quaternions given as 4 component arrays, ``None`` for a structural
+    zero; terms with a zero factor are skipped (a component with no terms stays ``None``)."""
+    out = []
+    for terms in _MUL_TERMS:
+        acc = None
+        for a, b, sign in terms:
+            if p[a] is None or q[b] is None:
+                continue
+            t = p[a] * q[b]
+            acc = (t if sign > 0 else -t) if acc is None else (acc + t if sign > 0 else acc - t)
+        out.append(acc)
     return out
