@@ -321,23 +321,18 @@ def _all_subsets(y: Array, subsets: list[tuple[int, ...]]) -> tuple[Array, Array
     return jnp.stack(lams), jnp.stack(xs), jnp.stack(oks)
 
 
-def _select(table: np.ndarray, i: Array) -> Array:
-    """``table[i]`` for a small constant table and a traced index, by selects (no gather)."""
-    out = jnp.asarray(table[0])
-    for j in range(1, len(table)):
-        out = jnp.where(i == j, jnp.asarray(table[j]), out)
+def _select(a, i: Array) -> Array:
+    """``a[i]`` along the (short, static) leading axis of an array or constant table for a traced
+    index, by selects (no gather, no multiply: non-finite rows elsewhere cannot leak in)."""
+    out = jnp.asarray(a[0])
+    for j in range(1, len(a)):
+        out = jnp.where(i == j, jnp.asarray(a[j]), out)
     return out
 
 
 def _permute(a: Array, order: Array) -> Array:
-    """``a[order]`` along axis 0 for a short traced ``order``, by selects (no gather)."""
-    rows = []
-    for t in range(a.shape[0]):
-        r = a[0]
-        for j in range(1, a.shape[0]):
-            r = jnp.where(order[t] == j, a[j], r)
-        rows.append(r)
-    return jnp.stack(rows)
+    """``a[order]`` along axis 0 for a short traced ``order``, by selects."""
+    return jnp.stack([_select(a, order[t]) for t in range(a.shape[0])])
 
 
 def _sub_distance(y: Array, size: Array) -> tuple[Array, Array, Array]:
@@ -349,11 +344,7 @@ def _sub_distance(y: Array, size: Array) -> tuple[Array, Array, Array]:
     usable = oks & (jnp.asarray([max(s) for s in subsets]) < size)
     d2 = jnp.where(usable, jnp.sum(xs * xs, -1), jnp.inf)
     sel = jnp.argmin(d2)
-    return sel, _select_rows(lams, sel), _select_rows(xs, sel)
-
-
-def _select_rows(a: Array, i: Array) -> Array:
-    return jnp.sum(jnp.where((jnp.arange(a.shape[0]) == i)[:, None], a, 0), 0)
+    return sel, _select(lams, sel), _select(xs, sel)
 
 
 # ----------------------------------------------------------------------------- GJK loop
@@ -464,7 +455,7 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
         y = jax.vmap(shape.support)(dirs) - p
         eps = _eps(p.dtype)
         xs = jnp.stack([_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, dirs.shape[0] + 1)])
-        x = _select_rows(xs, size - 1)
+        x = _select(xs, size - 1)
         c = c_val + (p + x - jax.lax.stop_gradient(p + x))
     c = jnp.where(inside, p, c)
     dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
