@@ -8,16 +8,13 @@ Writes experiments/results/demo.json. Later studies live beside it (bench_projec
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
 import jax.numpy as jnp
 
 import jaxlimits as jl
-
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
+from experiments.output import write_results
 
 
 def shoulder_limits() -> dict[str, jl.JointLimit]:
@@ -72,10 +69,7 @@ def main(argv=None):
         print(f"{r['limit']:<18} {r['inside_fraction']:>7.3f} {r['mean_violation_deg']:>10.2f} "
               f"{r['max_violation_deg']:>9.2f} {r['max_violation_after_clamp_deg']:>12.2e} "
               f"{str(r['grad_finite']):>7} {r['ns_per_rotation']:>7.1f}")
-    os.makedirs(RESULTS, exist_ok=True)
-    name = "demo_quick.json" if args.quick else "demo.json"
-    with open(os.path.join(RESULTS, name), "w") as f:
-        json.dump({"n": n, "rows": rows}, f, indent=1)
+    write_results("demo_quick" if args.quick else "demo", {"n": n, "rows": rows})
     return rows
 
 

@@ -9,8 +9,6 @@ Prints two tables and writes experiments/results/accuracy.json.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import warnings
 
@@ -23,9 +21,8 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
+from experiments.output import write_results  # noqa: E402
 from experiments.problems import KINDS, all_seqs, make_limit, random_quats, singular_quats  # noqa: E402
-
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
 def _sign_err(a, b):
@@ -125,9 +122,7 @@ def main(argv=None):
     for r in lims:
         print(f"{r['limit']:<26} {r['dtype']:>8} {r['nonfinite_grad_q']:>12} {r['nonfinite_grad_limit']:>14} "
               f"{r['max_violation_of_clamp']:>15.2e}")
-    os.makedirs(RESULTS, exist_ok=True)
-    with open(os.path.join(RESULTS, "accuracy_quick.json" if args.quick else "accuracy.json"), "w") as f:
-        json.dump({"maps": maps, "limits": lims}, f, indent=1)
+    write_results("accuracy_quick" if args.quick else "accuracy", {"maps": maps, "limits": lims})
     return maps, lims
 
 

@@ -22,8 +22,6 @@ Prints tables, writes experiments/results/bench.json and bench.png (log-log scal
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 
 import jax
@@ -34,10 +32,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
+from experiments.output import write_results  # noqa: E402
 from experiments.problems import random_quats  # noqa: E402
 from experiments.timing import best_time, progress  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
 D = np.deg2rad
 
 
@@ -255,16 +253,7 @@ def main(argv=None):
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat, "numpy": base,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
-    os.makedirs(RESULTS, exist_ok=True)
-    name = "bench_quick" if quick else "bench"
-    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
-        json.dump(out, f, indent=1)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+    def draw(plt):
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
         ns = [r["n"] for r in by_n]
         ax[0].loglog(ns, [r["clamp_s"] for r in by_n], "o-", label="SwingTwist.clamp f32")
@@ -276,10 +265,9 @@ def main(argv=None):
         ax[1].semilogx(js, [r["ns_per_rotation"] for r in by_j], "o-")
         ax[1].set_xlabel("joints per call")
         ax[1].set_ylabel("ns per rotation")
-        fig.tight_layout()
-        fig.savefig(os.path.join(RESULTS, name + ".png"), dpi=120)
-    except ImportError:
-        pass
+        return fig
+
+    write_results("bench_quick" if quick else "bench", out, draw)
     return out
 
 

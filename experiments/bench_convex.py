@@ -15,8 +15,6 @@ bench_convex.png (iterations histogram).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 
 import jax
 
@@ -26,10 +24,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
+from experiments.output import write_results  # noqa: E402
 from experiments.problems import HULL_KINDS, hull_closest_reference, hull_queries, random_hull  # noqa: E402
 from experiments.timing import best_time, progress  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
 N_MAX = 64
 DEGENERATE = ("coincident", "collinear", "coplanar")
 
@@ -188,17 +186,9 @@ def main(argv=None):
         print(f"  {r['dtype']:>7}: {r['queries']} queries, fwd {r['fwd_ns_per_query']:.0f} ns/query, "
               f"fwd+VJP {r['fwd_vjp_ns_per_query']:.0f} ns/query")
 
-    os.makedirs(RESULTS, exist_ok=True)
-    name = "bench_convex_quick" if args.quick else "bench_convex"
     out = {"accuracy": acc, "ellipsoid": ell, "throughput": thr, "hulls_per_dim": n_hulls}
-    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
-        json.dump(out, f, indent=1)
-    try:
-        import matplotlib
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+    def draw(plt):
         fig, ax = plt.subplots(figsize=(5, 3.2))
         for dim, it in its.items():
             ax.hist(it.ravel(), bins=np.arange(0, it.max() + 2) - 0.5, alpha=0.6, label=f"{dim}D, float64")
@@ -206,10 +196,9 @@ def main(argv=None):
         ax.set_ylabel("queries")
         ax.set_yscale("log")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(os.path.join(RESULTS, name + ".png"), dpi=120)
-    except ImportError:
-        pass
+        return fig
+
+    write_results("bench_convex_quick" if args.quick else "bench_convex", out, draw)
     return out
 
 

@@ -9,8 +9,6 @@ Prints a table, writes experiments/results/bench_projection.json and bench_proje
 from __future__ import annotations
 
 import argparse
-import json
-import os
 
 import jax
 
@@ -20,10 +18,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
+from experiments.output import write_results  # noqa: E402
 from experiments.problems import degenerate_set, hard_set, project_bisection, well_set  # noqa: E402
 from experiments.timing import best_time, progress  # noqa: E402
-
-RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
 def accuracy(dim, dtype, n, seed=0, quick=False):
@@ -121,16 +118,7 @@ def main(argv=None):
     for r in results["rows"]:
         print(f"  dim {r['dim']} {r['dtype']}: " + ", ".join(
             f"{k}: {v:.1e}" for k, v in r["err_by_fixed_steps"].items()))
-    os.makedirs(RESULTS, exist_ok=True)
-    name = "bench_projection_quick" if args.quick else "bench_projection"
-    with open(os.path.join(RESULTS, name + ".json"), "w") as f:
-        json.dump(results, f, indent=1)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+    def draw(plt):
         fig, ax = plt.subplots(figsize=(6, 4))
         for r in results["rows"]:
             ks = list(r["err_by_fixed_steps"])
@@ -140,10 +128,9 @@ def main(argv=None):
         ax.set_ylabel("max closest-point error / max r")
         ax.set_title("Projection accuracy vs step count (hard set)")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(os.path.join(RESULTS, name + ".png"), dpi=100)
-    except ImportError:
-        print("matplotlib not installed: no figure (pip install -e '.[experiments]')")
+        return fig
+
+    write_results("bench_projection_quick" if args.quick else "bench_projection", results, draw, dpi=100)
     return results
 
 

@@ -7,6 +7,7 @@ import numpy as np
 
 from experiments import __main__ as demo
 from experiments import bench, bench_convex, bench_projection
+from experiments.output import RESULTS
 
 
 def test_demo_quick():
@@ -16,7 +17,7 @@ def test_demo_quick():
         assert r["grad_finite"]
         assert r["max_violation_after_clamp_deg"] <= 0.5  # float32; qvec near π resolves to ~sqrt(eps)
         assert 0 <= r["inside_fraction"] <= 1
-    assert os.path.exists(os.path.join(demo.RESULTS, "demo_quick.json"))
+    assert os.path.exists(os.path.join(RESULTS, "demo_quick.json"))
 
 
 def test_bench_projection_quick():
@@ -28,7 +29,7 @@ def test_bench_projection_quick():
         assert r["max_F_of_c"] <= 10 * np.finfo(r["dtype"]).eps
         assert r["max_residual_rad"] <= (1e-4 if r["dtype"] == "float32" else 1e-10)
         assert r["ns_fwd"] > 0 and r["optx_ns_fwd"] > 0
-    with open(os.path.join(bench_projection.RESULTS, "bench_projection_quick.json")) as f:
+    with open(os.path.join(RESULTS, "bench_projection_quick.json")) as f:
         assert json.load(f)["quick"] is True
 
 
@@ -39,7 +40,7 @@ def test_bench_convex_quick():
         assert r["max_dist_err"] <= (1e-5 if r["dtype"] == "float32" else 1e-9)
         assert r["at_cap"] == 0
     assert all(r["fwd_ns_per_query"] > 0 for r in res["throughput"])
-    assert os.path.exists(os.path.join(bench_convex.RESULTS, "bench_convex_quick.json"))
+    assert os.path.exists(os.path.join(RESULTS, "bench_convex_quick.json"))
 
 
 def test_bench_quick():
