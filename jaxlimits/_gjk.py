@@ -42,7 +42,9 @@ curvature term on curved ones.
 
 from __future__ import annotations
 
+import functools
 import itertools
+import operator
 from typing import NamedTuple
 
 import equinox as eqx
@@ -51,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._quaternion import _as_float, _eps, _rsqrt
+from ._quaternion import _as_float, _computed_once, _eps, _rsqrt
 
 __all__ = [
     "ConvexShape",
@@ -217,6 +219,11 @@ class AffineShape(ConvexShape):
 
 
 # ----------------------------------------------------------------------------- sub-distance
+#
+# The simplex arithmetic works on component lists: a vector is a tuple of d scalars, a simplex a
+# list of k vectors. Under vmap every scalar becomes one (n,) array, so XLA's CPU backend runs
+# each formula lane-parallel (SIMD). Written on (k, d) arrays, vmap made (n, k, d) arrays whose
+# tiny minor axes it cannot vectorize, and each stack / slice split the fusions.
 
 
 def _subsets(k: int) -> list[tuple[int, ...]]:
@@ -230,63 +237,87 @@ def _compaction(k: int) -> np.ndarray:
     return np.array([list(s) + [i for i in range(k) if i not in s] for s in _subsets(k)])
 
 
+def _sum(xs):
+    return functools.reduce(operator.add, xs)
+
+
+def _dot(a, b):
+    return _sum([x * y for x, y in zip(a, b)])
+
+
+def _sub(a, b):
+    return tuple(x - y for x, y in zip(a, b))
+
+
+def _scale(a, s):
+    return tuple(x * s for x in a)
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
 def _cross2(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
-def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, Array, Array]:
+def _vec(a: Array) -> tuple:
+    return tuple(a[i] for i in range(a.shape[-1]))
+
+
+def _support(shape: ConvexShape, u: tuple) -> tuple:
+    return _vec(shape.support(jnp.stack(u)))
+
+
+def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tuple, Array]:
     """Barycentric coordinates (over the subset), closest point to 0 of the subset's affine hull,
-    and whether the subset's volume is resolvable. ``y (k, d)`` simplex points minus the query."""
+    and whether the subset's volume is resolvable. ``y``: the k simplex points minus the query."""
     pts = [y[i] for i in idx]
-    m, d = len(pts), y.shape[-1]
-    one = jnp.ones((), y.dtype)
+    m, d = len(pts), len(pts[0])
+    dtype = pts[0][0].dtype
     if m == 1:
-        return one[None], pts[0], jnp.array(True)
+        return [jnp.ones((), dtype)], pts[0], jnp.array(True)
     y0 = pts[0]
-    es = [p - y0 for p in pts[1:]]
+    es = [_sub(p, y0) for p in pts[1:]]
     facet_normal = None
     if m == 2:
-        ee = jnp.dot(es[0], es[0])
-        ok = ee > eps**2 * (jnp.dot(pts[0], pts[0]) + jnp.dot(pts[1], pts[1]))
+        ee = _dot(es[0], es[0])
+        ok = ee > eps**2 * (_dot(pts[0], pts[0]) + _dot(pts[1], pts[1]))
         den = jnp.where(ok, ee, 1)
-        lam = jnp.stack([jnp.dot(pts[1], es[0]), -jnp.dot(y0, es[0])]) / den
+        lam = [_dot(pts[1], es[0]) / den, -_dot(y0, es[0]) / den]
         if d == 2:
-            facet_normal = jnp.stack([-es[0][1], es[0][0]]), den
+            facet_normal = (-es[0][1], es[0][0]), den
     elif m == 3 and d == 3:
-        n = jnp.cross(es[0], es[1])
-        nn = jnp.dot(n, n)
-        ok = nn > eps**2 * jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1])
+        n = _cross(es[0], es[1])
+        nn = _dot(n, n)
+        ok = nn > eps**2 * _dot(es[0], es[0]) * _dot(es[1], es[1])
         den = jnp.where(ok, nn, 1)
         a, b, c = pts
-        lam = jnp.stack([jnp.dot(n, jnp.cross(b, c - b)), jnp.dot(n, jnp.cross(c, a - c)),
-                         jnp.dot(n, jnp.cross(a, b - a))]) / den
+        lam = [_dot(n, _cross(b, _sub(c, b))) / den, _dot(n, _cross(c, _sub(a, c))) / den,
+               _dot(n, _cross(a, _sub(b, a))) / den]
         facet_normal = n, den
     elif m == 3:  # d == 2: a full-dimensional triangle
         det = _cross2(es[0], es[1])
-        ok = jnp.abs(det) > eps**2 * jnp.sqrt(jnp.dot(es[0], es[0]) * jnp.dot(es[1], es[1]))
+        ok = jnp.abs(det) > eps**2 * jnp.sqrt(_dot(es[0], es[0]) * _dot(es[1], es[1]))
         den = jnp.where(ok, det, 1)
         a, b, c = pts
-        lam = jnp.stack([_cross2(b, c - b), _cross2(c, a - c), _cross2(a, b - a)]) / den
+        lam = [_cross2(b, _sub(c, b)) / den, _cross2(c, _sub(a, c)) / den, _cross2(a, _sub(b, a)) / den]
     else:  # m == 4, d == 3: a tetrahedron
         e1, e2, e3 = es
-        vol = jnp.dot(e1, jnp.cross(e2, e3))
-        scale = jnp.sqrt(jnp.dot(e1, e1) * jnp.dot(e2, e2) * jnp.dot(e3, e3))
+        vol = _dot(e1, _cross(e2, e3))
+        scale = jnp.sqrt(_dot(e1, e1) * _dot(e2, e2) * _dot(e3, e3))
         # only exact / underflowing degeneracy is refused: a tetrahedron (or triangle in 2D)
         # whose volume is at the rounding level decides "inside" with an error at the rounding
         # level (thin needles in float32 reach relative volumes ~eps)
         ok = jnp.abs(vol) > eps**2 * scale
         den = jnp.where(ok, vol, 1)
         a, b, c, e = pts
-        lam = jnp.stack([
-            jnp.dot(b, jnp.cross(c - b, e - b)),
-            -jnp.dot(a, jnp.cross(e2, e3)),
-            -jnp.dot(a, jnp.cross(e3, e1)),
-            -jnp.dot(a, jnp.cross(e1, e2)),
-        ]) / den
+        lam = [_dot(b, _cross(_sub(c, b), _sub(e, b))) / den, -_dot(a, _cross(e2, e3)) / den,
+               -_dot(a, _cross(e3, e1)) / den, -_dot(a, _cross(e1, e2)) / den]
     if m == d + 1:
         # full-dimensional: the affine hull is the whole space, the origin projects to itself
         # (Σ λ_i y_i would carry the coordinates' rounding times |y|)
-        x = jnp.zeros_like(y0)
+        x = tuple(jnp.zeros_like(c) for c in y0)
     elif facet_normal is not None:
         # a facet (edge in 2D, triangle in 3D): along its normal n, x = n (n·x̃)/|n|², with the
         # affine x̃ = y0 + Σ λ_i e_i. Σ λ_i y_i has an absolute error eps·|y| (and Σ λ_i ≠ 1 by
@@ -294,57 +325,58 @@ def _subset_closest(y: Array, idx: tuple[int, ...], eps: float) -> tuple[Array, 
         # a wrong, nearly parallel facet. n·y0 has the same value, but n's direction error on a
         # thin facet times |y0|, while in n·x̃ it multiplies only |x̃| ≈ dist.
         n, nn = facet_normal
-        xt = y0 + sum(lam[i] * es[i - 1] for i in range(1, m))
-        x = n * (jnp.dot(n, xt) / nn)
-    elif m == 2:  # a 3D edge
+        xt = tuple(_sum([y0[j]] + [lam[i] * es[i - 1][j] for i in range(1, m)]) for j in range(d))
+        x = _scale(n, _dot(n, xt) / nn)
+    else:  # m == 2, a 3D edge
         # y0 − e (y0·e)/|e|² as e × (y0 × e)/|e|²: orthogonal to e up to eps·|x|. Σ λ_i y_i errs
         # by eps·|y| along e, and on a long edge that tilt makes the next support pick the edge's
         # own end (GJK stops early on needle-like hulls).
-        x = jnp.cross(es[0], jnp.cross(y0, es[0])) / den
-    else:
-        x = sum(lam[i] * pts[i] for i in range(m))
+        x = tuple(c / den for c in _cross(es[0], _cross(y0, es[0])))
     return lam, x, ok
 
 
-def _all_subsets(y: Array, subsets: list[tuple[int, ...]]) -> tuple[Array, Array, Array]:
-    """For each subset: coordinates over its points ``(n_sub, k)`` (zero-padded, in the subset's
-    order), point ``(n_sub, d)``, valid ``(n_sub,)`` (resolvable, coordinates >= 0)."""
-    k = y.shape[0]
-    eps = _eps(y.dtype)
-    lams, xs, oks = [], [], []
-    zero = jnp.zeros((), y.dtype)
-    for idx in subsets:
-        lam, x, ok = _subset_closest(y, idx, eps)
-        lams.append(jnp.concatenate([lam, jnp.broadcast_to(zero, (k - len(idx),))]))
-        xs.append(x)
-        oks.append(ok & jnp.all(lam >= 0))
-    return jnp.stack(lams), jnp.stack(xs), jnp.stack(oks)
-
-
 def _select(a, i: Array) -> Array:
-    """``a[i]`` along the (short, static) leading axis of an array or constant table for a traced
-    index, by selects (no gather, no multiply: non-finite rows elsewhere cannot leak in)."""
+    """``a[i]`` along the (short, static) leading axis of a list or constant table for a traced
+    index, by selects (no gather, no multiply: non-finite entries elsewhere cannot leak in)."""
     out = jnp.asarray(a[0])
     for j in range(1, len(a)):
         out = jnp.where(i == j, jnp.asarray(a[j]), out)
     return out
 
 
-def _permute(a: Array, order: Array) -> Array:
-    """``a[order]`` along axis 0 for a short traced ``order``, by selects."""
-    return jnp.stack([_select(a, order[t]) for t in range(a.shape[0])])
+def _permute(a: list, order: list) -> list:
+    """``[a[order[t]] for t]`` for a list of vectors and traced slot indices, by selects."""
+    return [tuple(_select([v[j] for v in a], o) for j in range(len(a[0]))) for o in order]
 
 
-def _sub_distance(y: Array, size: Array) -> tuple[Array, Array, Array]:
+def _sub_distance(y: list, size: Array) -> tuple[Array, list, tuple]:
     """Closest point to the origin of conv(y[:size]) over the faces that contain y[0] (the new
     support point; the others' faces were searched before). Returns (subset index into
-    :func:`_subsets`, its coordinates ``(k,)`` in the subset's order, point)."""
-    subsets = _subsets(y.shape[0])
-    lams, xs, oks = _all_subsets(y, subsets)
-    usable = oks & (jnp.asarray([max(s) for s in subsets]) < size)
-    d2 = jnp.where(usable, jnp.sum(xs * xs, -1), jnp.inf)
-    sel = jnp.argmin(d2)
-    return sel, _select(lams, sel), _select(xs, sel)
+    :func:`_subsets`, its coordinates (k, zero-padded, in the subset's order), point)."""
+    k = len(y)
+    eps = _eps(y[0][0].dtype)
+    subsets = _subsets(k)
+    lams, xs, sel, best = [], [], None, None
+    for j, idx in enumerate(subsets):
+        lam_j, x_j, ok = _subset_closest(y, idx, eps)
+        ok = functools.reduce(jnp.logical_and, [ok] + [c >= 0 for c in lam_j])
+        if max(idx) > 0:
+            ok = ok & (max(idx) < size)
+        d2 = jnp.where(ok, _dot(x_j, x_j), jnp.inf)
+        lams.append(lam_j + [jnp.zeros_like(lam_j[0])] * (k - len(idx)))
+        xs.append(x_j)
+        if j == 0:
+            sel, best = jnp.zeros((), jnp.int32), d2
+        else:
+            # strictly smaller: ties keep the earlier (smaller) face, as argmin would
+            better = d2 < best
+            sel, best = jnp.where(better, j, sel), jnp.where(better, d2, best)
+    # computed once and stored: every slot of the new simplex is selected by it (XLA would
+    # otherwise evaluate the whole comparison chain again inside each of those selects)
+    sel = _computed_once(sel)
+    lam = [_select([lm[i] for lm in lams], sel) for i in range(k)]
+    x = tuple(_select([xj[i] for xj in xs], sel) for i in range(len(y[0])))
+    return sel, lam, x
 
 
 # ----------------------------------------------------------------------------- GJK loop
@@ -367,51 +399,55 @@ class GJKInfo(NamedTuple):
 
 def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     """GJK on C − p. The simplex is kept compacted: its ``size`` points in slots 0.., the newest
-    first. Returns (directions (k, d) whose supports are the simplex, size, inside, iterations,
-    converged, v = closest point − p)."""
+    first. Returns (directions: k vectors whose supports are the simplex, size, inside,
+    iterations, converged, v = closest point − p as a (d,) array)."""
     d = p.shape[-1]
     k = d + 1
     dtype = p.dtype
     tol = 16 * _eps(dtype)
     order_table = _compaction(k)
     size_table = np.array([len(s) for s in _subsets(k)])
-    u0 = jnp.zeros((d,), dtype).at[0].set(1)
-    w0 = shape.support(u0)
-    dirs = jnp.zeros((k, d), dtype).at[0].set(u0)
-    pts = jnp.zeros((k, d), dtype).at[0].set(w0)
-    v = w0 - p
-    lam0 = jnp.zeros((k,), dtype).at[0].set(1)
+    pv = _vec(p)
+    zero = jnp.zeros((), dtype)
+    u0 = (jnp.ones((), dtype),) + (zero,) * (d - 1)
+    w0 = _support(shape, u0)
+    dirs = [u0] + [(zero,) * d] * (k - 1)
+    pts = [w0] + [(zero,) * d] * (k - 1)
+    lam0 = [jnp.ones((), dtype)] + [zero] * (k - 1)
     # state: dirs, pts, size, lam, v, it, done, inside
-    init = (dirs, pts, jnp.array(1), lam0, v, jnp.array(0), jnp.array(False), jnp.array(False))
+    init = (dirs, pts, jnp.array(1), lam0, _sub(w0, pv), jnp.array(0), jnp.array(False), jnp.array(False))
+    pmax = functools.reduce(jnp.maximum, [jnp.abs(c) for c in pv])
 
     def cond(st):
         return (~st[6]) & (st[5] < max_iters)
 
     def body(st):
         dirs, pts, size, lam, v, it, _, _ = st
-        u = -v
-        w = shape.support(u)
-        x = lam @ pts  # the current closest point in the shape's coordinates
-        vv = jnp.dot(v, v)
+        u = tuple(-c for c in v)
+        w = _support(shape, u)
+        # the current closest point, in the shape's coordinates
+        x = tuple(_sum([lam[i] * pts[i][j] for i in range(k)]) for j in range(d))
+        vv = _dot(v, v)
         nv = jnp.sqrt(vv)
-        mag = jnp.maximum(jnp.max(jnp.abs(x)), jnp.max(jnp.abs(w)))
-        inside = nv <= tol * jnp.maximum(mag, jnp.max(jnp.abs(p)))
+        mag = functools.reduce(jnp.maximum, [jnp.abs(c) for c in x + w])
+        inside = nv <= tol * jnp.maximum(mag, pmax)
         # duality gap v·(x − w), with x − w = (y_0 − w) + Σ λ_i (y_i − y_0) from shape-side
         # differences: its rounding is eps·|shape|, not eps·|p| (far queries keep their
         # resolution), and the coordinates' errors move x along the face, orthogonal to v
         # (Σ λ_i y_i − w would carry (Σ λ_i − 1)·w, which on thin faces stops GJK early)
-        xw = pts[0] - w + lam[1:] @ (pts[1:] - pts[0])
-        gap = jnp.dot(v, xw)
+        xw = tuple(_sum([pts[0][j] - w[j]] + [lam[i] * (pts[i][j] - pts[0][j]) for i in range(1, k)])
+                   for j in range(d))
+        gap = _dot(v, xw)
         finite = jnp.isfinite(gap)
         stop = inside | (gap <= tol * nv * mag) | ~finite
         # the new point in front; the simplex is not full here (a full one contains p: inside)
-        n_dirs = jnp.concatenate([u[None], dirs[:-1]])
-        n_pts = jnp.concatenate([w[None], pts[:-1]])
-        n_sel, n_lam, n_v = _sub_distance(n_pts - p, jnp.minimum(size + 1, k))
-        order = _select(order_table, n_sel)
-        progress = jnp.dot(n_v, n_v) < vv
-        done = stop | ~progress
-        keep = lambda new, old: jnp.where(done, old, new)  # noqa: E731
+        n_dirs = [u] + dirs[:-1]
+        n_pts = [w] + pts[:-1]
+        n_sel, n_lam, n_v = _sub_distance([_sub(q, pv) for q in n_pts], jnp.minimum(size + 1, k))
+        order = [_computed_once(_select(order_table[:, t], n_sel)) for t in range(k)]
+        progress = _dot(n_v, n_v) < vv
+        done = _computed_once(stop | ~progress)  # read by every slot's select: stored once
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(done, b, a), new, old)  # noqa: E731
         return (
             keep(_permute(n_dirs, order), dirs), keep(_permute(n_pts, order), pts),
             keep(_select(size_table, n_sel), size), keep(n_lam, lam), keep(n_v, v),
@@ -419,7 +455,7 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         )
 
     dirs, _, size, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
-    return dirs, size, inside, it, done, v
+    return dirs, size, inside, it, done, jnp.stack(v)
 
 
 def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
@@ -452,10 +488,11 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
     else:
         # the active face (the simplex's first `size` points) with the live shape and query:
         # exact derivative of the projection
-        y = jax.vmap(shape.support)(dirs) - p
+        pv = _vec(p)
+        y = [_sub(_support(shape, u), pv) for u in dirs]
         eps = _eps(p.dtype)
-        xs = jnp.stack([_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, dirs.shape[0] + 1)])
-        x = _select(xs, size - 1)
+        xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
+        x = jnp.stack([_select([xm[j] for xm in xs], size - 1) for j in range(p.shape[-1])])
         c = c_val + (p + x - jax.lax.stop_gradient(p + x))
     c = jnp.where(inside, p, c)
     dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))

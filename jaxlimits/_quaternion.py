@@ -85,15 +85,20 @@ def _shared(x: Array) -> Array:
 
 
 def _computed_once(x: Array) -> Array:
-    """``x + 0`` as a reduction, for values derived from the limits (small arrays).
+    """``x + 0`` (``x or False`` for booleans) as a reduction: a value XLA stores once instead of
+    re-evaluating it inside every fusion that reads it.
 
-    XLA counts sin, cos and tan as cheap and fuses them, unmaterialized, into every
-    per-rotation loop that uses them, so they are evaluated per element (~4–12 ns each in
-    float32 on the CPU); a reduction counts as expensive, so it is computed once and the
-    per-rotation loops read its result. Measured with the limits as jit arguments (A/B, 10^6,
-    float32): clamp+VJP SwingTwist mrp 326 -> 278 ns, Hinge 75 -> 66 ns, forward unchanged.
+    For values derived from the limits (small arrays): XLA counts sin, cos and tan as cheap
+    and fuses them, unmaterialized, into every per-rotation loop that uses them, so they are
+    evaluated per element (~4–12 ns each in float32 on the CPU); a reduction counts as
+    expensive, so it is computed once and the per-rotation loops read its result. Measured with
+    the limits as jit arguments (A/B, 10^6, float32): clamp+VJP SwingTwist mrp 326 -> 278 ns,
+    Hinge 75 -> 66 ns, forward unchanged.
+    For per-lane values read by many consumers (GJK's chosen face, read by every slot of the new
+    simplex): a long chain of cheap selects and compares would be duplicated into each.
     """
-    return jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0)
+    z = jnp.stack([x, jnp.zeros_like(x)])
+    return jnp.any(z, axis=0) if x.dtype == jnp.bool_ else jnp.sum(z, axis=0, dtype=x.dtype)
 
 
 def _eps(dtype) -> float:

@@ -200,8 +200,8 @@ def test_shape_combinators():
                                np.asarray(jl.project_convex(jnp.asarray(q), jl.Polytope(v))), atol=1e-14)
     vb = jnp.asarray(rng.normal(size=(4, 10, 3)))
     out = jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv)))(vb, jnp.asarray(q[:4]))
-    for i in range(4):
-        np.testing.assert_array_equal(np.asarray(out[i]), np.asarray(_proj(jnp.asarray(q[i]), vb[i])))
+    for i in range(4):  # batched and unbatched code may round differently (FMA contraction)
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(_proj(jnp.asarray(q[i]), vb[i])), rtol=0, atol=1e-14)
 
 
 @settings(max_examples=15, deadline=None)
