@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 DEFAULT_MAX_ITERS = 64
+_CHUNK = 16384  # queries per GJK batch, see _chunked
 
 
 # ----------------------------------------------------------------------------- shapes
@@ -500,6 +501,25 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
     return c, it, conv, dist, size
 
 
+def _chunked(f, x: Array):
+    """``f(x)`` for a batch ``x (m, d)``, run ``_CHUNK`` rows at a time (``lax.map`` over chunks,
+    the last one padded with copies of row 0) when m is larger.
+
+    GJK's loop state and temporaries are ~100 arrays per lane: in one piece at 10^6 queries they
+    are several times the input (peak 32x in float32) and spill out of the caches every
+    iteration; a chunk's fit in L2, and each chunk's loop stops at its own slowest lane.
+    """
+    m = x.shape[0]
+    if m <= _CHUNK:
+        return f(x)
+    nc = -(-m // _CHUNK)
+    pad = nc * _CHUNK - m
+    if pad:
+        x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
+    out = jax.lax.map(f, x.reshape((nc, _CHUNK) + x.shape[1:]))
+    return jax.tree_util.tree_map(lambda a: a.reshape((nc * _CHUNK,) + a.shape[2:])[:m], out)
+
+
 def project_convex(
     point: ArrayLike,
     shape: ConvexShape,
@@ -527,7 +547,7 @@ def project_convex(
     shape = jax.tree_util.tree_map(lambda x: x.astype(dtype) if eqx.is_array(x) else x, shape)
     batch = p.shape[:-1]
     flat = p.reshape(-1, d)
-    c, it, conv, dist, size = jax.vmap(lambda x: _closest_one(x, shape, max_iters))(flat)
+    c, it, conv, dist, size = _chunked(jax.vmap(lambda x: _closest_one(x, shape, max_iters)), flat)
     bad = ~jnp.all(jnp.isfinite(flat), -1)
     c = jnp.where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
     if not return_info:

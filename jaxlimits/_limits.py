@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._gjk import Polytope, project_convex
+from ._gjk import Polytope, _chunked, project_convex
 from ._maps import (
     _expmap_scale,
     _expmap_ws,
@@ -627,7 +627,10 @@ class ConvexHull(JointLimit):
         def clamp_vec(v):
             return _vec_to_quat_onto_ball(project_convex(v, hull, max_iters=self.max_iters))
 
-        return _closer_of_antipodes(q, clamp_vec)
+        # the whole clamp chunk by chunk (the hull is one for all rotations, nothing to broadcast):
+        # the two clamps of ±v and their quaternions then never exist at full size
+        flat = _chunked(lambda x: _closer_of_antipodes(x, clamp_vec), q.reshape(-1, 4))
+        return flat.reshape(q.shape)
 
 
 _SPACE_BOUND = {"qvec": 1.0, "expmap": PI, "mrp": 1.0}
