@@ -303,3 +303,30 @@ def test_swing_hull_from_quaternions_keeps_measured_swings():
         poses = jl.quat_mul(frame, rel)
         lim = jl.SwingHull((-0.3, 0.5), poses, twist_axis="y", order=order, frame=frame)
         assert float(_VIOL(lim, poses).max()) < 1e-12
+
+
+def test_chunked_batches_match_one_piece(monkeypatch):
+    """Batches larger than _CHUNK run chunk by chunk (last one padded): same values, info and
+    gradients as one vmapped piece, for project_convex and ConvexHull.clamp."""
+    rng = np.random.default_rng(11)
+    v = jnp.asarray(rng.normal(size=(12, 3)) * 0.3)
+    x = jnp.asarray(rng.normal(size=(2, 101, 3)) * 0.6)  # 202 queries: 4 chunks of 64, the last padded
+    q = jnp.asarray(rng.normal(size=(202, 4)))
+    lim = jl.ConvexHull(jl.qvec_to_quat(v))
+
+    def run():  # a new function per call: jit's trace cache must not serve the other chunk size
+        def f(x, v, q):
+            c, vjp, info = jax.vjp(lambda x, v: jl.project_convex(x, jl.Polytope(v), return_info=True), x, v,
+                                   has_aux=True)
+            out, vjq = jax.vjp(lim.clamp, q)
+            return c, info, vjp(jnp.cos(3 * c)), out, vjq(jnp.cos(3 * out))
+
+        return jax.jit(f)(x, v, q)
+
+    monkeypatch.setattr(jl._gjk, "_CHUNK", 64)
+    chunked = run()
+    monkeypatch.setattr(jl._gjk, "_CHUNK", 10**6)
+    whole = run()
+    for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
