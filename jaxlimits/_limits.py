@@ -538,13 +538,22 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
     may hold only one of them: take the closer of the two clamps there (w within 4·sqrt(eps) of
     0, the noise level of w = sqrt(1 - |v|²)).
     """
-    # One traced clamp_vec mapped over the two signs (a 2-step loop), not two copies: half the
-    # compiled code and compile time, same work.
-    o1, o2 = jax.lax.map(clamp_vec, jnp.stack([q[..., 1:], -q[..., 1:]]))
-    d1 = jnp.abs(_sum_last(q * o1))
-    d2 = jnp.abs(_sum_last(q * o2))
-    use2 = (q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))) & (d2 > d1)
-    return jnp.where(use2[..., None], o2, o1)
+    # One traced clamp_vec in a 2-step loop over the sign, not two copies: half the compiled
+    # code and compile time, same work. v is read from outside and the loop carries only the
+    # chosen clamp: neither ±v nor the two clamps are ever stacked.
+    v = q[..., 1:]
+    near0 = q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))
+
+    def step(carry, s):
+        o_prev, d_prev = carry
+        o = clamp_vec(s * v)
+        d = jnp.abs(_sum_last(q * o))
+        use = (s > 0) | (near0 & (d > d_prev))  # the +v clamp first, then -v where closer at w = 0
+        return (jnp.where(use[..., None], o, o_prev), jnp.where(use, d, d_prev)), None
+
+    init = (jnp.zeros_like(q), jnp.zeros_like(q[..., 0]))
+    (out, _), _ = jax.lax.scan(step, init, jnp.array([1, -1], q.dtype))
+    return out
 
 
 def _vec_to_quat_onto_ball(v: Array) -> Array:
