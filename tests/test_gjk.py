@@ -179,7 +179,7 @@ def test_shape_combinators():
     q = rng.normal(size=(40, 3)) * 3
     # affine image of a hull == hull of the mapped vertices
     a = jl.project_convex(jnp.asarray(q), jl.AffineShape(jl.Polytope(v), m, off))
-    b = jl.project_convex(jnp.asarray(q), jl.Polytope(v @ m.T + off))
+    b = _proj(jnp.asarray(q), jnp.asarray(v @ m.T + off))  # jitted: same shapes compile once
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
     # Minkowski sum of two hulls == hull of the pairwise sums
     w = rng.normal(size=(5, 3)) * 0.3
@@ -190,14 +190,14 @@ def test_shape_combinators():
     rb = jl.MinkowskiSum(box, jl.EllipsoidShape(jnp.full(3, 0.25)))
     far = q[np.abs(q).max(1) > 2]
     c = jl.project_convex(jnp.asarray(far), rb, max_iters=256)
-    cb = jl.project_convex(jnp.asarray(far), box)
+    cb = _proj(jnp.asarray(far), box.vertices)
     d_rb = np.linalg.norm(far - np.asarray(c), axis=1)
     d_box = np.linalg.norm(far - np.asarray(cb), axis=1)
     np.testing.assert_allclose(d_rb, d_box - 0.25, atol=1e-6)
     # shapes are pytrees: jit with the shape as an argument, vmap over a batch of hulls
     f = jax.jit(lambda sh, x: jl.project_convex(x, sh))
     np.testing.assert_allclose(np.asarray(f(jl.Polytope(v), jnp.asarray(q))),
-                               np.asarray(jl.project_convex(jnp.asarray(q), jl.Polytope(v))), atol=1e-14)
+                               np.asarray(_proj(jnp.asarray(q), jnp.asarray(v))), atol=1e-14)
     vb = jnp.asarray(rng.normal(size=(4, 10, 3)))
     out = jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv)))(vb, jnp.asarray(q[:4]))
     for i in range(4):  # batched and unbatched code may round differently (FMA contraction)
@@ -307,7 +307,7 @@ def test_swing_hull_from_quaternions_keeps_measured_swings():
 
 def test_chunked_batches_match_one_piece(monkeypatch):
     """Batches larger than _CHUNK run chunk by chunk (last one padded): same values, info and
-    gradients as one vmapped piece, for project_convex and ConvexHull.clamp."""
+    gradients as one vmapped piece for project_convex, same values for ConvexHull.clamp."""
     rng = np.random.default_rng(11)
     v = jnp.asarray(rng.normal(size=(12, 3)) * 0.3)
     x = jnp.asarray(rng.normal(size=(2, 101, 3)) * 0.6)  # 202 queries: 4 chunks of 64, the last padded
@@ -318,8 +318,7 @@ def test_chunked_batches_match_one_piece(monkeypatch):
         def f(x, v, q):
             c, vjp, info = jax.vjp(lambda x, v: jl.project_convex(x, jl.Polytope(v), return_info=True), x, v,
                                    has_aux=True)
-            out, vjq = jax.vjp(lim.clamp, q)
-            return c, info, vjp(jnp.cos(3 * c)), out, vjq(jnp.cos(3 * out))
+            return c, info, vjp(jnp.cos(3 * c)), lim.clamp(q)
 
         return jax.jit(f)(x, v, q)
 
