@@ -262,12 +262,13 @@ def _cross2(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
-def _vec(a: Array) -> tuple:
+def _components(a: Array) -> tuple:
+    """The trailing axis of ``a`` as a tuple of arrays (a vector as its d scalars)."""
     return tuple(a[i] for i in range(a.shape[-1]))
 
 
 def _support(shape: ConvexShape, u: tuple) -> tuple:
-    return _vec(shape.support(jnp.stack(u)))
+    return _components(shape.support(jnp.stack(u)))
 
 
 def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tuple, Array]:
@@ -408,7 +409,7 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     tol = 16 * _eps(dtype)
     order_table = _compaction(k)
     size_table = np.array([len(s) for s in _subsets(k)])
-    pv = _vec(p)
+    pv = _components(p)
     zero = jnp.zeros((), dtype)
     u0 = (jnp.ones((), dtype),) + (zero,) * (d - 1)
     w0 = _support(shape, u0)
@@ -489,7 +490,7 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
     else:
         # the active face (the simplex's first `size` points) with the live shape and query:
         # exact derivative of the projection
-        pv = _vec(p)
+        pv = _components(p)
         y = [_sub(_support(shape, u), pv) for u in dirs]
         eps = _eps(p.dtype)
         xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
@@ -507,7 +508,7 @@ def _chunked(f, x: Array):
 
     GJK's loop state and temporaries are ~100 arrays per lane: in one piece at 10^6 queries they
     are several times the input (peak 32x in float32) and spill out of the caches every
-    iteration; a chunk's fit in L2, and each chunk's loop stops at its own slowest lane.
+    iteration; one chunk's arrays fit in L2, and each chunk's loop stops at its own slowest lane.
     """
     m = x.shape[0]
     if m <= _CHUNK:
