@@ -45,6 +45,7 @@ from ._quaternion import (
     _canonical_sign,
     _computed_once,
     _eps,
+    _materialized,
     _mul_sparse,
     _quat,
     _rsqrt,
@@ -193,8 +194,21 @@ def _prepare(q: ArrayLike) -> Array:
 
 @jax.custom_jvp
 def _canonical_unit(q: Array) -> Array:
-    """``quat_canonical(quat_normalize(q))``, with its tangent written per component."""
-    return quat_canonical(quat_normalize(q))
+    """``quat_canonical(quat_normalize(q))`` (NaN for a zero or non-finite q), with its tangent
+    written per component.
+
+    One scale ``s / |q|`` per rotation, behind :func:`_shared`: as ``q / sqrt(Σ q²)`` XLA's CPU
+    backend materialized ``q * q`` and the reduction as two arrays, each read again, and ran the
+    divide as a (scalar) rsqrt call: three loop fusions, now one (10^6 float32 rotations, A/B:
+    5.3–7.3 -> 2.8 ns per rotation; the floor is 0.7–1.3).
+    """
+    c = [q[..., i] for i in range(4)]
+    n2 = sum(ci * ci for ci in c)
+    ok = (n2 > 0) & jnp.isfinite(n2)
+    k = jnp.where(ok, _shared(_rsqrt(jnp.where(ok, n2, 1))), jnp.nan)
+    ks = k * _canonical_sign(q)
+    # |w|·k rather than w·ks: w >= 0 exactly, whatever rounding XLA gives each copy of w
+    return jnp.stack([jnp.abs(c[0]) * k] + [ci * ks for ci in c[1:]], axis=-1)
 
 
 @_canonical_unit.defjvp
@@ -434,7 +448,9 @@ class _SwingTwistBase(JointLimit):
         out = jnp.stack(_mul_sparse(sc, twist) if swing_first else _mul_sparse(twist, sc), axis=-1)
         if self.frame is not None:
             out = quat_mul(f, out)
-        return out
+        # Stored before clamp's canonical sign reads it (A/B at 10^6: qvec f32 84 -> 59 ns per
+        # rotation, f64 148 -> 125; mrp and expmap within noise, ±5%).
+        return _materialized(out)
 
 
 class SwingTwist(_SwingTwistBase):
@@ -583,7 +599,7 @@ class Ellipsoid(JointLimit):
 
     def _clamp(self, q):
         c = project_ellipsoid(q[..., 1:], _computed_once(jnp.sin(self.angles.astype(q.dtype) / 2)))
-        return _vec_to_quat_onto_ball(c)
+        return _materialized(_vec_to_quat_onto_ball(c))  # A/B: f32 95–119 -> 79–110 ns, f64 314 -> 286
 
 
 # ----------------------------------------------------------------------------- convex hulls (GJK)

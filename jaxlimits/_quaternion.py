@@ -101,6 +101,24 @@ def _computed_once(x: Array) -> Array:
     return jnp.any(z, axis=0) if x.dtype == jnp.bool_ else jnp.sum(z, axis=0, dtype=x.dtype)
 
 
+def _materialized(x: Array) -> Array:
+    """``x (..., n)`` itself, through an ``n × n`` identity matrix product, so that XLA writes it
+    out as an array before the work that reads it.
+
+    XLA's CPU backend computes a fusion whose root concatenates along the minor axis (a
+    ``jnp.stack(..., -1)`` of per-rotation components) element by element, and the elementwise
+    passes that follow are fused into it: ``clamp``'s canonical sign reads all four components
+    for each one, so each output element re-evaluated most of a SwingTwist clamp in scalar code
+    (qvec, float32: 50 of 80 ns per rotation in that one fusion, from XLA's CPU trace events).
+    A dot runs as a library kernel, so its operand is stored once and the sign is a cheap pass
+    over it. Where the last fusion is small (Hinge) the extra pass costs more than it saves, so
+    it is used only where measured faster. Exact for finite x (``x_j·1 + Σ x_k·0``); a NaN or
+    inf component makes its whole row NaN. The transpose (reverse mode) is the same product.
+    """
+    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    return jnp.einsum("...k,kj->...j", x, eye, precision=jax.lax.Precision.HIGHEST)
+
+
 def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
 
