@@ -21,6 +21,7 @@ across limits or to differentiate w.r.t. the limit, pass it as an argument:
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import ClassVar
 
@@ -28,6 +29,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._gjk import Polytope, _chunked, project_convex
@@ -57,7 +59,15 @@ from ._quaternion import (
     quat_mul,
     quat_normalize,
 )
-from ._swing_twist import _NAMED, _decompose, _twist_parts, _twist_quat, clamp_angle, clamp_half_angle
+from ._swing_twist import (
+    _NAMED,
+    _clamp_half_angle,
+    _decompose,
+    _twist_parts,
+    _twist_quat,
+    clamp_angle,
+    clamp_half_angle,
+)
 
 __all__ = ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "ConvexHull", "SwingHull", "JointLimit"]
 
@@ -357,6 +367,67 @@ class Hinge(JointLimit):
         tw, tp = _twist_parts(q, i)[:2]
         tw, tp = clamp_half_angle(tw, tp, self.lower.astype(q.dtype), self.upper.astype(q.dtype))
         return _twist_quat(tw, tp, i)
+
+    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
+        q = _quat(q)
+        return _hinge_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))
+
+    clamp.__doc__ = JointLimit.clamp.__doc__
+
+
+def _hinge_parts(q: Array, lower: Array, upper: Array, axis: int) -> tuple[Array, Array]:
+    """``Hinge.clamp`` and the mask of the rotations whose twist it left unchanged (valid,
+    not on the 180° swing singular set)."""
+    qn = _prepare(q)
+    tw, tp, _, _, sing = _twist_parts(qn, axis)
+    tw, tp, inside = _clamp_half_angle(tw, tp, lower, upper)
+    out = _nan_where_invalid(qn, quat_canonical(_twist_quat(tw, tp, axis)))
+    return out, inside & ~sing & ~jnp.isnan(qn[..., 0])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _hinge_clamp(q: Array, lower: Array, upper: Array, axis: int) -> Array:
+    """``Hinge.clamp`` with its derivative in q written out (the limits' through autodiff).
+
+    Where the twist is unchanged the output is ``σ (q_0, q_a) / ρ`` on components 0 and 1 + a,
+    ρ = |(q_0, q_a)| (the normalization of q cancels) and σ = ±1 the combined canonical
+    signs, so ``d out = (σ / ρ) (I − v vᵀ) (dq_0, dq_a)``, v = (q_0, q_a) / ρ; elsewhere (the
+    twist clamped to a limit, the singular set, invalid q) it is 0. Autodiff through the
+    normalization, decomposition and canonical signs made the reverse pass ~6× the forward one
+    (10^6 float32: 31 against 5 ns per rotation); this is one small fusion.
+    """
+    return _hinge_parts(q, lower, upper, axis)[0]
+
+
+def _is_zero(t) -> bool:
+    return type(t) is SymbolicZero
+
+
+@functools.partial(_hinge_clamp.defjvp, symbolic_zeros=True)
+def _hinge_clamp_jvp(axis, primals, tangents):
+    q, lower, upper = primals
+    dq, dlo, dhi = tangents
+    out, free = _hinge_parts(q, lower, upper, axis)
+    tan = jnp.zeros_like(out) if _is_zero(dq) else _hinge_q_tangent(q, dq, out, free, axis)
+    if not (_is_zero(dlo) and _is_zero(dhi)):
+        dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
+        tan = tan + jax.jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis)[0], (lower, upper),
+                            (dense(lower, dlo), dense(upper, dhi)))[1]
+    return out, tan
+
+
+def _hinge_q_tangent(q, dq, out, free, axis):
+    # zeros outside the mask, so that no NaN of an invalid q meets a zero in the transpose
+    q0, qa = jnp.where(free, q[..., 0], 1), jnp.where(free, q[..., 1 + axis], 0)
+    inv = _shared(_rsqrt(q0 * q0 + qa * qa))
+    v0, va = q0 * inv, qa * inv
+    sig = jnp.where(out[..., 0] * v0 + out[..., 1 + axis] * va < 0, -inv, inv)
+    d = jnp.unstack(dq, axis=-1)
+    dot = v0 * d[0] + va * d[1 + axis]
+    t0 = jnp.where(free, sig * (d[0] - v0 * dot), 0)
+    cols = [jnp.zeros_like(t0)] * 4
+    cols[0], cols[1 + axis] = t0, jnp.where(free, sig * (d[1 + axis] - va * dot), 0)
+    return jnp.stack(cols, axis=-1)
 
 
 # ----------------------------------------------------------------------------- Euler box

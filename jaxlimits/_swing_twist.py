@@ -164,6 +164,11 @@ def clamp_half_angle(
     m = (lower + upper)/2: in half angles φ < m/2 ± π/2 (always true for a bound above π/2,
     never for one below −π/2).
     """
+    return _clamp_half_angle(c, s, lower, upper)[:2]
+
+
+def _clamp_half_angle(c, s, lower, upper) -> tuple[Array, Array, Array]:
+    """:func:`clamp_half_angle` and the mask of the twists it left unchanged."""
     c, s, lower, upper = (_as_float(x) for x in (c, s, lower, upper))
     half_pi = math.pi / 2
     lo, hi = lower / 2, upper / 2
@@ -183,4 +188,4 @@ def clamp_half_angle(
     to_upper = jnp.where(above, up_from_above, up_from_below)
     inside = ~(above | below)
     return (jnp.where(inside, c, jnp.where(to_upper, c_hi, c_lo)),
-            jnp.where(inside, s, jnp.where(to_upper, s_hi, s_lo)))
+            jnp.where(inside, s, jnp.where(to_upper, s_hi, s_lo)), inside)

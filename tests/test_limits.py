@@ -250,6 +250,34 @@ def test_gradients_wrt_unnormalized_q_match_fd(kind):
         assert np.all(np.isfinite(np.asarray(g)))
 
 
+def test_hinge_derivatives_forward_reverse_and_limits():
+    # Hinge.clamp has a hand-written derivative in q (limits' through autodiff, joined only when
+    # their tangent is not a symbolic zero): forward and reverse mode must agree with each other
+    # and with central differences, for q and per-joint (broadcast) limits together, including
+    # rotations on the 180° swing (w = x = 0), at twist ±π and inside / outside the interval.
+    rng = np.random.default_rng(21)
+    q = random_quats(24, seed=22).reshape(8, 3, 4) * rng.uniform(0.5, 2.0, (8, 3, 1))
+    q[0, 0] = [0.0, 0.0, 0.6, 0.8]  # twist undefined
+    q[0, 1] = [0.0, 1.0, 0.0, 0.0]  # twist π
+    lo, hi = np.array([-1.0, -0.4, -3.0]), np.array([1.2, 0.3, 3.0])
+
+    def f(x):
+        qq, l, h = x[:96].reshape(8, 3, 4), x[96:99], x[99:]
+        return jl.Hinge(l, h, "x").clamp(qq).ravel()
+
+    x = jnp.asarray(np.concatenate([q.ravel(), lo, hi]))
+    jr = np.asarray(jax.jit(jax.jacrev(f))(x))
+    jf = np.asarray(jax.jit(jax.jacfwd(f))(x))
+    np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
+    keep = np.ones(len(x), bool)
+    keep[:4] = False  # the singular set: derivative 0 by convention, not the FD one
+    fd = fd_jacobian(f, np.asarray(x))
+    rows = np.ones(96, bool)
+    rows[:4] = False
+    np.testing.assert_allclose(jr[np.ix_(rows, keep)], fd[np.ix_(rows, keep)], rtol=1e-5, atol=1e-6)
+    assert np.all(jr[:4] == 0)
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="lower must be <= upper"):
         jl.Hinge(1.0, -1.0)
