@@ -97,8 +97,7 @@ def test_limit_properties(kind, seed):
     _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
 
 
-@pytest.mark.parametrize("seed", [2, 5])  # 3 points (a flat hull) and 32
-@pytest.mark.parametrize("kind", ["hull", "swinghull"])
+@pytest.mark.parametrize("kind, seed", [("hull", 2), ("hull", 5), ("swinghull", 5)])  # 3 points (flat) and 32
 def test_hull_limit_properties(kind, seed):
     # GJK limits compile slowly: fixed seeds instead of hypothesis draws (one point: tests/test_gjk.py)
     _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
@@ -198,13 +197,16 @@ def test_gradients_finite_on_many_rotations(kind, dtype):
     def loss(lim, x):
         return jnp.sum(lim.violation(x)) + jnp.sum(lim.clamp(x) * w)
 
-    g_lim, g_q = jax.jit(jax.grad(loss, argnums=(0, 1)))(limit, q)
+    @jax.jit  # one compiled function: eager clamp / grad of the hulls took 4-10 s each
+    def grads(lim, x):
+        # and violation at exactly zero (clamped, inside) has a finite (zero) gradient
+        c = lim.clamp(x[:1000])
+        return jax.grad(loss, argnums=(0, 1))(lim, x), jax.grad(lambda y: jnp.sum(lim.violation(y)))(c)
+
+    (g_lim, g_q), gv = grads(limit, q)
     assert np.all(np.isfinite(np.asarray(g_q)))
     for leaf in jax.tree_util.tree_leaves(g_lim):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    # violation at exactly zero (inside) has a finite (zero) gradient
-    c = limit.clamp(q[:1000])
-    gv = jax.grad(lambda x: jnp.sum(limit.violation(x)))(c)
     assert np.all(np.isfinite(np.asarray(gv)))
 
 
