@@ -264,8 +264,8 @@ def test_hinge_derivatives_forward_reverse_and_limits():
     lo, hi = np.array([-1.0, -0.4, -3.0]), np.array([1.2, 0.3, 3.0])
 
     def f(x):
-        qq, l, h = x[:96].reshape(8, 3, 4), x[96:99], x[99:]
-        return jl.Hinge(l, h, "x").clamp(qq).ravel()
+        qq, lo_, hi_ = x[:96].reshape(8, 3, 4), x[96:99], x[99:]
+        return jl.Hinge(lo_, hi_, "x").clamp(qq).ravel()
 
     x = jnp.asarray(np.concatenate([q.ravel(), lo, hi]))
     jr = np.asarray(jax.jit(jax.jacrev(f))(x))
