@@ -6,6 +6,7 @@ a NumPy baseline, compile time, latency, peak memory, and scaling.
 All figures come from one run on one machine, side by side:
 - per limit type, dtype and batch size (1, 1e2, 1e4, 1e6): ns per rotation of ``jit(clamp)`` and
   of ``jit(vjp of clamp)`` (forward + reverse pass w.r.t. q), their ratio, NaN count in the VJP;
+  each the best of 20 (n <= 1e4) or 5 rounds that run the floor, clamp and VJP in turn;
 - the floor: an elementwise pass (read (n, 4), write (n, 4): ``q * 1.0001``) on the same array;
 - compile time of ``jit(vmap(clamp))``, single-rotation latency (jitted, dispatch included;
   also with ``jax_cpu_enable_async_dispatch=False``, measured in a subprocess, and XLA's flop
@@ -39,7 +40,7 @@ import numpy as np  # noqa: E402
 import jaxlimits as jl  # noqa: E402
 from experiments.output import write_results  # noqa: E402
 from experiments.problems import random_quats  # noqa: E402
-from experiments.timing import best_time, progress  # noqa: E402
+from experiments.timing import best_time, best_times, progress  # noqa: E402
 
 D = np.deg2rad
 
@@ -65,7 +66,8 @@ def limits() -> dict[str, jl.JointLimit]:
 
 
 def _reps(n):
-    return 20 if n <= 10_000 else (5 if n < 1_000_000 else 2)
+    # at 1e6 the clamp / VJP ratios need more than 2 rounds: this VM drifts by ±30% between calls
+    return 20 if n <= 10_000 else (5 if n <= 1_000_000 else 2)
 
 
 def _data(n, dtype, seed=0):
@@ -93,9 +95,7 @@ def measure(name, lim, n, dtype):
     floor = jax.jit(floor_fn)
     jax.block_until_ready((clamp(lim, q), vjp(lim, q, ct), floor(q)))
     r = _reps(n)
-    t_f = best_time(floor, q, reps=r, warm=False)
-    t_c = best_time(clamp, lim, q, reps=r, warm=False)
-    t_v = best_time(vjp, lim, q, ct, reps=r, warm=False)
+    t_f, t_c, t_v = best_times([(floor, (q,)), (clamp, (lim, q)), (vjp, (lim, q, ct))], reps=r)
     g = np.asarray(vjp(lim, q, ct)[1])
     row = {"limit": name, "dtype": np.dtype(dtype).name, "n": n, "floor_ns": t_f / n * 1e9,
            "clamp_ns": t_c / n * 1e9, "vjp_ns": t_v / n * 1e9, "clamp_over_floor": t_c / t_f,

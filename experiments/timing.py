@@ -22,6 +22,19 @@ def best_time(fn, *args, reps: int = 5, warm: bool = True) -> float:
     return best
 
 
+def best_times(calls, reps: int = 5) -> list[float]:
+    """Best wall time (seconds) of each ``(fn, args)`` in ``calls``, over ``reps`` rounds that
+    run every call once in turn (interleaved, so that the machine's drift between rounds hits
+    all of them alike and their ratios stay comparable). No warm-up call."""
+    best = [np.inf] * len(calls)
+    for _ in range(reps):
+        for i, (fn, args) in enumerate(calls):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best
+
+
 def progress(msg: str) -> None:
     """A progress line on stderr (the tables go to stdout)."""
     print(f"  .. {msg}", file=sys.stderr, flush=True)

@@ -408,7 +408,7 @@ def _hinge_clamp_jvp(axis, primals, tangents):
     q, lower, upper = primals
     dq, dlo, dhi = tangents
     out, free = _hinge_parts(q, lower, upper, axis)
-    tan = jnp.zeros_like(out) if _is_zero(dq) else _hinge_q_tangent(q, dq, out, free, axis)
+    tan = jnp.zeros_like(out) if _is_zero(dq) else _hinge_q_tangent(q, dq, free, axis)
     if not (_is_zero(dlo) and _is_zero(dhi)):
         dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
         tan = tan + jax.jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis)[0], (lower, upper),
@@ -416,12 +416,15 @@ def _hinge_clamp_jvp(axis, primals, tangents):
     return out, tan
 
 
-def _hinge_q_tangent(q, dq, out, free, axis):
+def _hinge_q_tangent(q, dq, free, axis):
     # zeros outside the mask, so that no NaN of an invalid q meets a zero in the transpose
     q0, qa = jnp.where(free, q[..., 0], 1), jnp.where(free, q[..., 1 + axis], 0)
     inv = _shared(_rsqrt(q0 * q0 + qa * qa))
     v0, va = q0 * inv, qa * inv
-    sig = jnp.where(out[..., 0] * v0 + out[..., 1 + axis] * va < 0, -inv, inv)
+    # σ: the input's canonical sign makes the twist's w >= 0, so the output's is +1, except at
+    # w = 0, where both follow the first nonzero component (here q_a): σ = sign(q_0 or q_a).
+    # (Not read off the output, which XLA would then compute a second time.)
+    sig = jnp.where(jnp.where(q0 != 0, q0, qa) < 0, -inv, inv)
     d = jnp.unstack(dq, axis=-1)
     dot = v0 * d[0] + va * d[1 + axis]
     t0 = jnp.where(free, sig * (d[0] - v0 * dot), 0)
