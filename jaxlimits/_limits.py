@@ -228,7 +228,7 @@ def _canonical_unit_jvp(primals, tangents):
     # broadcasts: their transposes are reductions, which XLA's CPU backend does not fuse.
     (q,), (dq,) = primals, tangents
     out = _canonical_unit(q)
-    n2 = _sum_last(q * q)  # as in quat_normalize
+    n2 = _sum_last(q * q)  # the primal's sum of squares, in the same order
     ok = (n2 > 0) & jnp.isfinite(n2)
     k = _shared(_rsqrt(jnp.where(ok, n2, 1)))
     k = jnp.where(_canonical_sign(q) < 0, -k, k)
@@ -363,10 +363,7 @@ class Hinge(JointLimit):
         return cls(np.deg2rad(lower), np.deg2rad(upper), axis)
 
     def _clamp(self, q):
-        i = _axis_index(self.axis)
-        tw, tp = _twist_parts(q, i)[:2]
-        tw, tp = clamp_half_angle(tw, tp, self.lower.astype(q.dtype), self.upper.astype(q.dtype))
-        return _twist_quat(tw, tp, i)
+        return _hinge_twist(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))[0]
 
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         q = _quat(q)
@@ -375,14 +372,19 @@ class Hinge(JointLimit):
     clamp.__doc__ = JointLimit.clamp.__doc__
 
 
-def _hinge_parts(q: Array, lower: Array, upper: Array, axis: int) -> tuple[Array, Array]:
-    """``Hinge.clamp`` and the mask of the rotations whose twist it left unchanged (valid,
-    not on the 180° swing singular set)."""
-    qn = _prepare(q)
+def _hinge_twist(qn: Array, lower: Array, upper: Array, axis: int) -> tuple[Array, Array]:
+    """The clamped twist of canonical unit ``qn`` (``Hinge._clamp``) and the mask where it is
+    qn's own twist (not clamped to a limit, not on the 180° swing singular set)."""
     tw, tp, _, _, sing = _twist_parts(qn, axis)
     tw, tp, inside = _clamp_half_angle(tw, tp, lower, upper)
-    out = _nan_where_invalid(qn, quat_canonical(_twist_quat(tw, tp, axis)))
-    return out, inside & ~sing & ~jnp.isnan(qn[..., 0])
+    return _twist_quat(tw, tp, axis), inside & ~sing
+
+
+def _hinge_parts(q: Array, lower: Array, upper: Array, axis: int) -> tuple[Array, Array]:
+    """``Hinge.clamp`` and the mask of the valid rotations whose twist it left unchanged."""
+    qn = _prepare(q)
+    twist, free = _hinge_twist(qn, lower, upper, axis)
+    return _nan_where_invalid(qn, quat_canonical(twist)), free & ~jnp.isnan(qn[..., 0])
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -407,12 +409,15 @@ def _is_zero(t) -> bool:
 def _hinge_clamp_jvp(axis, primals, tangents):
     q, lower, upper = primals
     dq, dlo, dhi = tangents
-    out, free = _hinge_parts(q, lower, upper, axis)
-    tan = jnp.zeros_like(out) if _is_zero(dq) else _hinge_q_tangent(q, dq, free, axis)
-    if not (_is_zero(dlo) and _is_zero(dhi)):
+    if _is_zero(dlo) and _is_zero(dhi):
+        out, free = _hinge_parts(q, lower, upper, axis)
+        tan = jnp.zeros_like(out)
+    else:  # one evaluation gives the output, the mask and the limits' tangent
         dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
-        tan = tan + jax.jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis)[0], (lower, upper),
-                            (dense(lower, dlo), dense(upper, dhi)))[1]
+        out, tan, free = jax.jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis), (lower, upper),
+                                 (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
+    if not _is_zero(dq):
+        tan = tan + _hinge_q_tangent(q, dq, free, axis)
     return out, tan
 
 
