@@ -34,12 +34,15 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._gjk import Polytope, _chunked, project_convex
 from ._maps import (
+    _euler_layout,
+    _euler_parts,
+    _euler_quat,
+    _euler_quat_tangent,
+    _euler_tangent,
     _expmap_scale,
     _expmap_ws,
     _parse_seq,
     _qvec_w,
-    euler_to_quat,
-    quat_to_euler,
     qvec_to_quat,
 )
 from ._projection import _project_parts, default_steps, project_ellipsoid
@@ -61,11 +64,11 @@ from ._quaternion import (
 )
 from ._swing_twist import (
     _NAMED,
+    _clamp_angle,
     _clamp_half_angle,
     _decompose,
     _twist_parts,
     _twist_quat,
-    clamp_angle,
     clamp_half_angle,
 )
 
@@ -482,12 +485,78 @@ class EulerBox(JointLimit):
         return cls(np.deg2rad(lower), np.deg2rad(upper), seq)
 
     def _clamp(self, q):
-        e = quat_to_euler(q, self.seq)
-        lo, hi = self.lower.astype(q.dtype), self.upper.astype(q.dtype)
-        first = clamp_angle(e[..., 0], lo[..., 0], hi[..., 0])
-        mid = jnp.clip(e[..., 1], lo[..., 1], hi[..., 1])
-        third = clamp_angle(e[..., 2], lo[..., 2], hi[..., 2])
-        return euler_to_quat(jnp.stack([first, mid, third], -1), self.seq)
+        return _euler_box_parts(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)[0]
+
+    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
+        q = _quat(q)
+        return _euler_box_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)
+
+    clamp.__doc__ = JointLimit.clamp.__doc__
+
+
+def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str) -> tuple[Array, tuple]:
+    """``EulerBox._clamp`` of canonical unit ``qn``: the clamped rotation ``(..., 4)`` (not
+    canonical), and what its derivative needs: the clamped half angles' cosines and sines, the
+    masks where each angle is inside its range, the gimbal-lock masks."""
+    e, lock0, lock_pi = _euler_parts([qn[..., i] for i in range(4)], _euler_layout(seq))
+    first, free0 = _clamp_angle(e[0], lower[..., 0], upper[..., 0])
+    mid = jnp.clip(e[1], lower[..., 1], upper[..., 1])
+    free1 = (e[1] >= lower[..., 1]) & (e[1] <= upper[..., 1])
+    third, free2 = _clamp_angle(e[2], lower[..., 2], upper[..., 2])
+    half = jnp.stack([first, mid, third], -1) / 2
+    c, s = jnp.cos(half), jnp.sin(half)
+    c, s = [c[..., n] for n in range(3)], [s[..., n] for n in range(3)]
+    return jnp.stack(_euler_quat(c, s, seq), -1), (c, s, (free0, free1, free2), lock0, lock_pi)
+
+
+def _euler_box_out(q: Array, lower: Array, upper: Array, seq: str) -> tuple[Array, tuple]:
+    """``EulerBox.clamp`` and the auxiliaries of :func:`_euler_box_parts`, plus the valid mask."""
+    qn = _prepare(q)
+    out, aux = _euler_box_parts(qn, lower, upper, seq)
+    return _nan_where_invalid(qn, quat_canonical(out)), aux + (~jnp.isnan(qn[..., 0]),)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _euler_box_clamp(q: Array, lower: Array, upper: Array, seq: str) -> Array:
+    """``EulerBox.clamp`` with its derivative in q written out (the limits' through autodiff).
+
+    The Euler angles are invariant to q's scale and sign, so their tangent comes from q itself
+    (:func:`_euler_tangent`: three planar-angle derivatives), with no normalization's; each is
+    kept where the angle is inside its range (0 where clamped); the output's is
+    :func:`_euler_quat_tangent` (``½ (0, ω) ⊗ out + ½ out ⊗ (0, dθ u)``), linear in the output,
+    so the canonical sign carries over. Autodiff through the normalization, ``atan2``s, stacks
+    and slices made the reverse pass ~3× the forward one.
+    """
+    return _euler_box_out(q, lower, upper, seq)[0]
+
+
+@functools.partial(_euler_box_clamp.defjvp, symbolic_zeros=True)
+def _euler_box_clamp_jvp(seq, primals, tangents):
+    q, lower, upper = primals
+    dq, dlo, dhi = tangents
+    if _is_zero(dlo) and _is_zero(dhi):
+        out, aux = _euler_box_out(q, lower, upper, seq)
+        tan = jnp.zeros_like(out)
+    else:  # one evaluation gives the output, the auxiliaries and the limits' tangent
+        dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
+        out, tan, aux = jax.jvp(lambda lo, hi: _euler_box_out(q, lo, hi, seq), (lower, upper),
+                                (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
+    if not _is_zero(dq):
+        tan = tan + _euler_box_q_tangent(q, dq, out, aux, seq)
+    return out, tan
+
+
+def _euler_box_q_tangent(q, dq, out, aux, seq):
+    c, s, free, lock0, lock_pi, valid = aux
+    # q itself (finite where valid; the angles' tangent is scale and sign invariant)
+    qc = [jnp.where(valid, q[..., i], 1 if i == 0 else 0) for i in range(4)]
+    d_angles = _euler_tangent(qc, jnp.unstack(dq, axis=-1), lock0, lock_pi, _euler_layout(seq))
+    # zeros, not products with a 0 mask: no NaN of an invalid row meets the cotangent
+    d_angles = [jnp.where(f & valid, t, 0) for f, t in zip(free, d_angles)]
+    d_angles = jnp.unstack(_materialized(jnp.stack(d_angles, -1)), axis=-1)
+    outc = [jnp.where(valid, out[..., i], 0) for i in range(4)]
+    tan = _euler_quat_tangent(outc, c, s, d_angles, seq)
+    return jnp.stack([jnp.where(valid, t, 0) for t in tan], -1)
 
 
 # ----------------------------------------------------------------------------- swing-twist

@@ -246,44 +246,89 @@ def quat_to_euler(q: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 3"]:
     to 0 and the first carries the whole rotation, so the result is a valid solution; gradients
     there are finite (double-where guarded ``atan2``/``hypot``).
     """
-    extrinsic, (i, j, k) = _parse_seq(seq)
     q = _quat(q)
+    angles, _, _ = _euler_parts([q[..., i] for i in range(4)], _euler_layout(seq))
+    return jnp.stack(angles, axis=-1)
+
+
+def _euler_layout(seq: str) -> tuple[bool, bool, tuple[int, int, int], int]:
+    """Static layout of :func:`quat_to_euler` for ``seq``: (extrinsic, symmetric (proper), the
+    axes (i, j, k) of the formula, the sign of the permutation)."""
+    extrinsic, (i, j, k) = _parse_seq(seq)
     if not extrinsic:
         i, k = k, i
     symmetric = i == k
     if symmetric:
         k = 3 - i - j
-    sign = (i - j) * (j - k) * (k - i) // 2
-    w = q[..., 0]
-    qi, qj, qk = q[..., 1 + i], q[..., 1 + j], q[..., 1 + k]
+    return extrinsic, symmetric, (i, j, k), (i - j) * (j - k) * (k - i) // 2
+
+
+def _euler_abcd(c: list, layout) -> tuple:
+    """The linear combinations (a, b, c, d) of q's components ``c`` whose planar angles give the
+    Euler angles: half-sum atan2(b, a), half-difference atan2(d, c), middle 2·atan2(|cd|, |ab|)."""
+    _, symmetric, (i, j, k), sign = layout
+    w, qi, qj, qk = c[0], c[1 + i], c[1 + j], c[1 + k]
     if symmetric:
-        a, b, c, d = w, qi, qj, qk * sign
-    else:
-        a, b, c, d = w - qj, qi + qk * sign, qj + w, qk * sign - qi
-    # two-argument hypots, not a norm over a stack: reverse mode would zero-pad each slice
-    n_ab = _safe_sqrt(a * a + b * b)
-    n_cd = _safe_sqrt(c * c + d * d)
-    middle = 2 * _safe_atan2(n_cd, n_ab)
-    eps = _eps(q.dtype)
-    lock0 = n_cd <= eps * n_ab
-    lock_pi = (n_ab <= eps * n_cd) & ~lock0
-    half_sum = _safe_atan2(jnp.where(lock_pi, 0, b), jnp.where(lock_pi, 1, a))
-    half_diff = _safe_atan2(jnp.where(lock0, 0, d), jnp.where(lock0, 1, c))
+        return w, qi, qj, qk * sign
+    return w - qj, qi + qk * sign, qj + w, qk * sign - qi
+
+
+def _euler_assemble(half_sum, half_diff, middle, lock0, lock_pi, layout) -> list:
+    """The three angles (seq order, before the middle's offset and the wrap) from half-sum,
+    half-difference and middle. Linear in those three, so it maps their tangents too."""
+    extrinsic, symmetric, _, sign = layout
     first_i, third_i = (0, 2) if extrinsic else (2, 0)
     regular = [None, middle, None]
     regular[first_i] = half_sum - half_diff
     regular[third_i] = half_sum + half_diff
     locked_first = jnp.where(lock0, 2 * half_sum, 2 * half_diff * (-1 if extrinsic else 1))
     lock = lock0 | lock_pi
-    angles = [
-        jnp.where(lock, locked_first, regular[0]),
-        middle,
-        jnp.where(lock, 0, regular[2]),
-    ]
+    angles = [jnp.where(lock, locked_first, regular[0]), middle, jnp.where(lock, 0, regular[2])]
     if not symmetric:
         angles[third_i] = angles[third_i] * sign
+    return angles
+
+
+def _euler_parts(c: list, layout) -> tuple[list, Array, Array]:
+    """:func:`quat_to_euler` of the unit quaternion given as 4 components: (the 3 angles, the
+    gimbal-lock masks at middle 0 and at middle π (Tait-Bryan: -π/2 and π/2))."""
+    a, b, c, d = _euler_abcd(c, layout)
+    # two-argument hypots, not a norm over a stack: reverse mode would zero-pad each slice
+    n_ab = _safe_sqrt(a * a + b * b)
+    n_cd = _safe_sqrt(c * c + d * d)
+    middle = 2 * _safe_atan2(n_cd, n_ab)
+    eps = _eps(a.dtype)
+    lock0 = n_cd <= eps * n_ab
+    lock_pi = (n_ab <= eps * n_cd) & ~lock0
+    half_sum = _safe_atan2(jnp.where(lock_pi, 0, b), jnp.where(lock_pi, 1, a))
+    half_diff = _safe_atan2(jnp.where(lock0, 0, d), jnp.where(lock0, 1, c))
+    angles = _euler_assemble(half_sum, half_diff, middle, lock0, lock_pi, layout)
+    if not layout[1]:
         angles[1] = angles[1] - math.pi / 2
-    return jnp.stack([_wrap_pi(x) for x in angles], axis=-1)
+    return [_wrap_pi(x) for x in angles], lock0, lock_pi
+
+
+def _euler_tangent(c: list, dc: list, lock0: Array, lock_pi: Array, layout) -> list:
+    """Tangent of the Euler angles of :func:`_euler_parts` along ``dc`` (4 components), with the
+    lock masks of the forward pass. ``c``: q's components at any scale and sign (the angles are
+    invariant to both modulo 2π, so no normalization enters), finite, not all zero.
+
+    d atan2(y, x) = (x dy − y dx) / (x² + y²), 0 where the forward takes the constant 0 (the
+    half-sum at lock π, the half-difference at lock 0); the middle 2·atan2(n_cd, n_ab) has
+    2 (n_ab dn_cd − n_cd dn_ab) / (n_ab² + n_cd²) with dn = (x dx + y dy) / n, 0 at n = 0 (as
+    the guarded hypot's derivative). The same values as autodiff of :func:`quat_to_euler`."""
+    a, b, cc, d = _euler_abcd(c, layout)
+    da, db, dcc, dd = _euler_abcd(dc, layout)
+    ab2, cd2 = a * a + b * b, cc * cc + d * d
+    ok_s, ok_d = ~lock_pi & (ab2 > 0), ~lock0 & (cd2 > 0)
+    d_sum = jnp.where(ok_s, (a * db - b * da) / jnp.where(ok_s, ab2, 1), 0)
+    d_diff = jnp.where(ok_d, (cc * dd - d * dcc) / jnp.where(ok_d, cd2, 1), 0)
+    # n_ab / n_cd and n_cd / n_ab, each 0 where its denominator is
+    r_ab = jnp.where(cd2 > 0, jnp.sqrt(ab2 / jnp.where(cd2 > 0, cd2, 1)), 0)
+    r_cd = jnp.where(ab2 > 0, jnp.sqrt(cd2 / jnp.where(ab2 > 0, ab2, 1)), 0)
+    scale = 2 / (ab2 + cd2)
+    d_mid = scale * (r_ab * (cc * dcc + d * dd) - r_cd * (a * da + b * db))
+    return _euler_assemble(d_sum, d_diff, d_mid, lock0, lock_pi, layout)
 
 
 def euler_to_quat(angles: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 4"]:
@@ -292,20 +337,52 @@ def euler_to_quat(angles: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 4
     Same conventions as :func:`quat_to_euler` and SciPy's ``from_euler``; the product of the
     three elementary quaternions, not canonicalized (smooth in the angles).
     """
-    extrinsic, axes = _parse_seq(seq)
     angles = _vec(angles, "angles")
     half = angles / 2
     c, s = jnp.cos(half), jnp.sin(half)
+    c, s = [c[..., n] for n in range(3)], [s[..., n] for n in range(3)]
+    out = _euler_quat(c, s, seq)
+    return jnp.stack([jnp.zeros_like(c[0]) if x is None else x for x in out], axis=-1)
+
+
+def _euler_quat(c: list, s: list, seq: str) -> list:
+    """:func:`euler_to_quat` from the half angles' cosines and sines (3 each, seq order): the
+    product of the three elementary quaternions, as 4 components (``None`` for a structural 0)."""
+    extrinsic, axes = _parse_seq(seq)
     # elementary quaternions as component lists with structural zeros (None), multiplied without
     # them: half the products of a dense quat_mul, and its reverse mode no longer carries
     # cotangents for the zeros through stacks and slices (the VJP cost 4.8× the forward)
     elems = []
     for n, ax in enumerate(axes):
-        e = [c[..., n], None, None, None]
-        e[1 + ax] = s[..., n]
+        e = [c[n], None, None, None]
+        e[1 + ax] = s[n]
         elems.append(e)
     if extrinsic:
-        out = _mul_sparse(elems[2], _mul_sparse(elems[1], elems[0]))
-    else:
-        out = _mul_sparse(elems[0], _mul_sparse(elems[1], elems[2]))
-    return jnp.stack([jnp.zeros_like(c[..., 0]) if x is None else x for x in out], axis=-1)
+        return _mul_sparse(elems[2], _mul_sparse(elems[1], elems[0]))
+    return _mul_sparse(elems[0], _mul_sparse(elems[1], elems[2]))
+
+
+def _euler_quat_tangent(out: list, c: list, s: list, d_angles: list, seq: str) -> list:
+    """Tangent of :func:`_euler_quat`'s output ``out`` (4 components; or of -out: the map is
+    linear in it) along the angles' tangents ``d_angles``.
+
+    With out = e_L ⊗ e_1 ⊗ e_R (the outer, middle and inner elementary rotations; the first
+    angle is the outer one for extrinsic sequences, the third for intrinsic ones) and
+    ∂e/∂θ = ½ (0, u) ⊗ e for a rotation about the unit axis u:
+    ``d out = ½ ((0, ω) ⊗ out + out ⊗ (0, dθ_R u_R))``, ω = dθ_L u_L + dθ_1 R(e_L) u_1, where
+    R(e_L) u_1 = cos θ_L u_1 + sin θ_L (u_L × u_1) (consecutive axes are perpendicular).
+    """
+    extrinsic, axes = _parse_seq(seq)
+    lo, hi = (2, 0) if extrinsic else (0, 2)
+    u_lo, u_mid, u_hi = axes[lo], axes[1], axes[hi]
+    cos_lo = c[lo] * c[lo] - s[lo] * s[lo]
+    sin_lo = 2 * s[lo] * c[lo]
+    u_cross = 3 - u_lo - u_mid  # u_lo × u_mid = ±e_cross
+    sign = 1 if (u_mid - u_lo) % 3 == 1 else -1
+    omega = [None] * 4
+    omega[1 + u_lo], omega[1 + u_mid] = d_angles[lo], d_angles[1] * cos_lo
+    omega[1 + u_cross] = d_angles[1] * sin_lo * sign
+    inner = [None] * 4
+    inner[1 + u_hi] = d_angles[hi]
+    left, right = _mul_sparse(omega, out), _mul_sparse(out, inner)
+    return [0.5 * (x + y) for x, y in zip(left, right)]

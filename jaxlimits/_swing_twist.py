@@ -126,7 +126,11 @@ def clamp_angle(theta: ArrayLike, lower: ArrayLike, upper: ArrayLike) -> Float[A
     engines do, sends some angles to the far end.) Exactly opposite the arc's midpoint the
     lower end is chosen. Differentiable: gradient 1 inside, 0 outside.
     """
-    theta, lower, upper = (_as_float(x) for x in (theta, lower, upper))
+    return _clamp_angle(*(_as_float(x) for x in (theta, lower, upper)))[0]
+
+
+def _clamp_angle(theta: Array, lower: Array, upper: Array) -> tuple[Array, Array]:
+    """:func:`clamp_angle` and the mask where the angle is inside the arc (derivative 1)."""
     two_pi = 2 * math.pi
     d = jnp.mod(theta - lower, two_pi)  # in [0, 2π)
     width = upper - lower
@@ -137,7 +141,7 @@ def clamp_angle(theta: ArrayLike, lower: ArrayLike, upper: ArrayLike) -> Float[A
     outside = jnp.where(dist_upper < dist_lower, upper, lower)
     out = jnp.where(inside_wrapped, wrapped, outside)
     direct = (theta >= lower) & (theta <= upper)
-    return jnp.where(direct, theta, out)
+    return jnp.where(direct, theta, out), direct | inside_wrapped
 
 
 def _before(c: Array, s: Array, cb: Array, sb: Array) -> Array:

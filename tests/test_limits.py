@@ -280,6 +280,55 @@ def test_hinge_derivatives_forward_reverse_and_limits():
     assert np.all(jr[:4] == 0)
 
 
+@pytest.mark.parametrize("seq", ["XYZ", "zyx", "ZXZ", "yxy"])
+def test_euler_box_derivatives_forward_reverse_and_limits(seq):
+    # EulerBox.clamp has a hand-written derivative in q (limits' through autodiff): forward and
+    # reverse mode agree with each other, with autodiff through the plain pipeline (the base
+    # class's clamp of EulerBox._clamp) on every row, gimbal lock, w = 0, identity and -q
+    # included, and with central differences away from those sets and the box's faces.
+    proper = seq[0].lower() == seq[2].lower()
+    mid_c = PI / 2 if proper else 0.0
+    rng = np.random.default_rng(31)
+    q = random_quats(24, seed=32).reshape(8, 3, 4) * rng.uniform(0.5, 2.0, (8, 3, 1))
+    special = jl.euler_to_quat(jnp.array([[0.3, mid_c + PI / 2, 0.2], [0.4, mid_c - PI / 2, -0.1],
+                                          [2.9, mid_c + 0.2, -3.0]]), seq)
+    q[0] = np.asarray(special)  # gimbal lock at both ends, first / third angle near ±π
+    q[1, 0] = [1.0, 0.0, 0.0, 0.0]
+    q[1, 1] = [0.0, 0.6, 0.8, 0.0]  # angle π
+    q[1, 2] = -q[2, 2]
+    # per joint (broadcast over the batch): a box that clamps most rotations, one that holds
+    # most, one in between
+    lo = np.array([[-1.0, -0.5, -0.8], [-3.0, -1.4, -3.0], [0.2, -0.2, -2.0]])
+    hi = np.array([[0.9, 0.6, 1.1], [3.0, 1.4, 3.0], [2.0, 0.4, 0.5]])
+    lo[:, 1] += mid_c
+    hi[:, 1] += mid_c
+
+    def f(x, plain=False):
+        qq, lo_, hi_ = x[:96].reshape(8, 3, 4), x[96:105].reshape(3, 3), x[105:].reshape(3, 3)
+        lim = jl.EulerBox(lo_, hi_, seq)
+        return (jl.JointLimit.clamp(lim, qq) if plain else lim.clamp(qq)).ravel()
+
+    x = jnp.asarray(np.concatenate([q.ravel(), lo.ravel(), hi.ravel()]))
+    jr = np.asarray(jax.jit(jax.jacrev(f))(x))
+    jf = np.asarray(jax.jit(jax.jacfwd(f))(x))
+    ja = np.asarray(jax.jit(jax.jacrev(lambda x: f(x, plain=True)))(x))
+    assert np.all(np.isfinite(jr)) and np.all(np.isfinite(jf))
+    np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jr, ja, rtol=1e-9, atol=1e-9)
+    # central differences on the regular rotations (not the specials above), where no angle is
+    # within the FD step of its limit
+    e = np.asarray(jl.quat_to_euler(q.reshape(-1, 4), seq)).reshape(8, 3, 3)
+    gap = np.minimum(np.abs(e - lo), np.abs(e - hi)).min(-1)
+    regular = np.ones((8, 3), bool)
+    regular[:2] = False
+    regular &= gap > 1e-3
+    assert regular.sum() >= 12
+    rows = np.repeat(regular.ravel(), 4)
+    fd = fd_jacobian(f, np.asarray(x))
+    np.testing.assert_allclose(jr[rows], fd[rows], rtol=1e-5, atol=1e-6)
+    assert np.abs(jr[rows][:, 96:]).max() > 0.1  # some rows clamped to a limit
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="lower must be <= upper"):
         jl.Hinge(1.0, -1.0)
