@@ -488,18 +488,45 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
         c = jnp.where(resid(jax.lax.stop_gradient(c2)) < resid(c1), c2, c1 + (c2 - jax.lax.stop_gradient(c2)))
         v = jax.lax.stop_gradient(c) - p_sg
     else:
-        # the active face (the simplex's first `size` points) with the live shape and query:
-        # exact derivative of the projection
-        pv = _components(p)
-        y = [_sub(_support(shape, u), pv) for u in dirs]
-        eps = _eps(p.dtype)
-        xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
-        x = jnp.stack([_select([xm[j] for xm in xs], size - 1) for j in range(p.shape[-1])])
-        c = c_val + (p + x - jax.lax.stop_gradient(p + x))
+        dyn, static = eqx.partition(shape, eqx.is_array)
+        c = _polytope_point(c_val, p, dyn, dirs, size, static)
     c = jnp.where(inside, p, c)
     dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
     size = jnp.where(inside, p.shape[-1] + 1, size)
     return c, it, conv, dist, size
+
+
+def _face_point(p: Array, shape: ConvexShape, dirs: list, size: Array) -> Array:
+    """p + the closest point to 0 of the affine hull of the face ``s(dirs[:size]) − p``: GJK's
+    closest point, as a function of the live query and shape numbers."""
+    pv = _components(p)
+    y = [_sub(_support(shape, u), pv) for u in dirs]
+    eps = _eps(p.dtype)
+    xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
+    return p + jnp.stack([_select([xm[j] for xm in xs], size - 1) for j in range(p.shape[-1])])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
+def _polytope_point(c_val, p, shape_dyn, dirs, size, shape_static):
+    """GJK's closest point ``c_val`` of a polytope, whose derivative w.r.t. the query and the
+    shape's numbers is that of the active face's affine projection (:func:`_face_point`).
+
+    A custom JVP, so that the face's formulas are traced and compiled only when a derivative is
+    taken: the forward pass returns ``c_val`` as it is (ConvexHull clamp: XLA code and compile
+    time for a value that was added as ``x − stop_gradient(x)``)."""
+    return c_val
+
+
+@_polytope_point.defjvp
+def _polytope_point_jvp(shape_static, primals, tangents):
+    c_val, p, shape_dyn, dirs, size = primals
+    _, dp, dshape, _, _ = tangents
+
+    def face(p_, dyn):
+        return _face_point(p_, eqx.combine(dyn, shape_static), dirs, size)
+
+    _, dc = jax.jvp(face, (p, shape_dyn), (dp, dshape))
+    return c_val, dc
 
 
 def _chunked(f, x: Array):
