@@ -69,6 +69,18 @@ DEFAULT_MAX_ITERS = 64
 _CHUNK = 16384  # queries per GJK batch, see _chunked
 
 
+def _where(c, a, b):
+    """``jnp.where(c, a, b)`` as one ``lax.select`` on broadcast operands. ``jnp.where`` is a
+    jitted function: each of its ~250 uses in a ConvexHull clamp was a nested call that vmap
+    batched and lowering emitted on its own (trace + lower of ``jit(vmap(clamp))``, with the
+    batched initial state below: 0.61 -> 0.36 s, float32)."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    dt = jnp.result_type(a, b)
+    shape = jnp.broadcast_shapes(jnp.shape(c), a.shape, b.shape)
+    return jax.lax.select(jnp.broadcast_to(c, shape), jnp.broadcast_to(a.astype(dt), shape),
+                          jnp.broadcast_to(b.astype(dt), shape))
+
+
 # ----------------------------------------------------------------------------- shapes
 
 
@@ -152,7 +164,7 @@ class EllipsoidShape(ConvexShape):
         ru = self.radii * u
         n2 = jnp.sum(ru * ru)
         pos = n2 > 0
-        scale = jnp.where(pos, _rsqrt(jnp.where(pos, n2, 1)), 0)
+        scale = _where(pos, _rsqrt(_where(pos, n2, 1)), 0)
         return self.centre + self.radii * ru * scale
 
     @property
@@ -285,7 +297,7 @@ def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tu
     if m == 2:
         ee = _dot(es[0], es[0])
         ok = ee > eps**2 * (_dot(pts[0], pts[0]) + _dot(pts[1], pts[1]))
-        den = jnp.where(ok, ee, 1)
+        den = _where(ok, ee, 1)
         lam = [_dot(pts[1], es[0]) / den, -_dot(y0, es[0]) / den]
         if d == 2:
             facet_normal = (-es[0][1], es[0][0]), den
@@ -293,7 +305,7 @@ def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tu
         n = _cross(es[0], es[1])
         nn = _dot(n, n)
         ok = nn > eps**2 * _dot(es[0], es[0]) * _dot(es[1], es[1])
-        den = jnp.where(ok, nn, 1)
+        den = _where(ok, nn, 1)
         a, b, c = pts
         lam = [_dot(n, _cross(b, _sub(c, b))) / den, _dot(n, _cross(c, _sub(a, c))) / den,
                _dot(n, _cross(a, _sub(b, a))) / den]
@@ -301,7 +313,7 @@ def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tu
     elif m == 3:  # d == 2: a full-dimensional triangle
         det = _cross2(es[0], es[1])
         ok = jnp.abs(det) > eps**2 * jnp.sqrt(_dot(es[0], es[0]) * _dot(es[1], es[1]))
-        den = jnp.where(ok, det, 1)
+        den = _where(ok, det, 1)
         a, b, c = pts
         lam = [_cross2(b, _sub(c, b)) / den, _cross2(c, _sub(a, c)) / den, _cross2(a, _sub(b, a)) / den]
     else:  # m == 4, d == 3: a tetrahedron
@@ -312,7 +324,7 @@ def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tu
         # whose volume is at the rounding level decides "inside" with an error at the rounding
         # level (thin needles in float32 reach relative volumes ~eps)
         ok = jnp.abs(vol) > eps**2 * scale
-        den = jnp.where(ok, vol, 1)
+        den = _where(ok, vol, 1)
         a, b, c, e = pts
         lam = [_dot(b, _cross(_sub(c, b), _sub(e, b))) / den, -_dot(a, _cross(e2, e3)) / den,
                -_dot(a, _cross(e3, e1)) / den, -_dot(a, _cross(e1, e2)) / den]
@@ -342,7 +354,7 @@ def _select(a, i: Array) -> Array:
     index, by selects (no gather, no multiply: non-finite entries elsewhere cannot leak in)."""
     out = jnp.asarray(a[0])
     for j in range(1, len(a)):
-        out = jnp.where(i == j, jnp.asarray(a[j]), out)
+        out = _where(i == j, jnp.asarray(a[j]), out)
     return out
 
 
@@ -364,7 +376,7 @@ def _sub_distance(y: list, size: Array) -> tuple[Array, list, tuple]:
         ok = functools.reduce(jnp.logical_and, [ok] + [c >= 0 for c in lam_j])
         if max(idx) > 0:
             ok = ok & (max(idx) < size)
-        d2 = jnp.where(ok, _dot(x_j, x_j), jnp.inf)
+        d2 = _where(ok, _dot(x_j, x_j), jnp.inf)
         lams.append(lam_j + [jnp.zeros_like(lam_j[0])] * (k - len(idx)))
         xs.append(x_j)
         if j == 0:
@@ -372,7 +384,7 @@ def _sub_distance(y: list, size: Array) -> tuple[Array, list, tuple]:
         else:
             # strictly smaller: ties keep the earlier (smaller) face, as argmin would
             better = d2 < best
-            sel, best = jnp.where(better, j, sel), jnp.where(better, d2, best)
+            sel, best = _where(better, j, sel), _where(better, d2, best)
     # computed once and stored: every slot of the new simplex is selected by it (XLA would
     # otherwise evaluate the whole comparison chain again inside each of those selects)
     sel = _computed_once(sel)
@@ -418,6 +430,11 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     lam0 = [jnp.ones((), dtype)] + [zero] * (k - 1)
     # state: dirs, pts, size, lam, v, it, done, inside
     init = (dirs, pts, jnp.array(1), lam0, _sub(w0, pv), jnp.array(0), jnp.array(False), jnp.array(False))
+    # every part of the state made to depend on the query (select(c, x, x), which XLA folds to
+    # x): vmap's while-loop rule then finds the batched state in one pass over the body instead
+    # of batching it again once the constants turn out to become batched after an iteration
+    live = pv[0] == pv[0]
+    init = jax.tree_util.tree_map(lambda x: _where(live, x, x), init)
     pmax = functools.reduce(jnp.maximum, [jnp.abs(c) for c in pv])
 
     def cond(st):
@@ -449,7 +466,7 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         order = [_computed_once(_select(order_table[:, t], n_sel)) for t in range(k)]
         progress = _dot(n_v, n_v) < vv
         done = _computed_once(stop | ~progress)  # read by every slot's select: stored once
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(done, b, a), new, old)  # noqa: E731
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: _where(done, b, a), new, old)  # noqa: E731
         return (
             keep(_permute(n_dirs, order), dirs), keep(_permute(n_pts, order), pts),
             keep(_select(size_table, n_sel), size), keep(n_lam, lam), keep(n_v, v),
@@ -475,7 +492,7 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
 
         def newton(cc, sh, pp):
             u = pp - cc
-            u_safe = jnp.where(inside, jnp.ones_like(u), u)
+            u_safe = _where(inside, jnp.ones_like(u), u)
             jac = jax.lax.stop_gradient(jax.jacfwd(shape_sg.support)(jax.lax.stop_gradient(u_safe)))
             return jnp.linalg.solve(eye + jac, jac @ pp + sh.support(jax.lax.stop_gradient(u_safe)))
 
@@ -483,16 +500,16 @@ def _closest_one(p: Array, shape: ConvexShape, max_iters: int):
             return jnp.sum((cc - shape_sg.support(p_sg - cc)) ** 2)
 
         c1 = newton(c_val, shape_sg, p_sg)
-        c1 = jnp.where(resid(c1) < resid(c_val), c1, c_val)
+        c1 = _where(resid(c1) < resid(c_val), c1, c_val)
         c2 = newton(c1, shape, p)
-        c = jnp.where(resid(jax.lax.stop_gradient(c2)) < resid(c1), c2, c1 + (c2 - jax.lax.stop_gradient(c2)))
+        c = _where(resid(jax.lax.stop_gradient(c2)) < resid(c1), c2, c1 + (c2 - jax.lax.stop_gradient(c2)))
         v = jax.lax.stop_gradient(c) - p_sg
     else:
         dyn, static = eqx.partition(shape, eqx.is_array)
         c = _polytope_point(c_val, p, dyn, dirs, size, static)
-    c = jnp.where(inside, p, c)
-    dist = jnp.where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
-    size = jnp.where(inside, p.shape[-1] + 1, size)
+    c = _where(inside, p, c)
+    dist = _where(inside, 0, jnp.sqrt(jnp.dot(v, v)))
+    size = _where(inside, p.shape[-1] + 1, size)
     return c, it, conv, dist, size
 
 
@@ -577,8 +594,8 @@ def project_convex(
     flat = p.reshape(-1, d)
     c, it, conv, dist, size = _chunked(jax.vmap(lambda x: _closest_one(x, shape, max_iters)), flat)
     bad = ~jnp.all(jnp.isfinite(flat), -1)
-    c = jnp.where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
+    c = _where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
     if not return_info:
         return c
-    return c, GJKInfo(it.reshape(batch), conv.reshape(batch), jnp.where(bad, jnp.nan, dist).reshape(batch),
+    return c, GJKInfo(it.reshape(batch), conv.reshape(batch), _where(bad, jnp.nan, dist).reshape(batch),
                       size.reshape(batch))

@@ -524,8 +524,11 @@ def _euler_box_clamp(q: Array, lower: Array, upper: Array, seq: str) -> Array:
     (:func:`_euler_tangent`: three planar-angle derivatives), with no normalization's; each is
     kept where the angle is inside its range (0 where clamped); the output's is
     :func:`_euler_quat_tangent` (``½ (0, ω) ⊗ out + ½ out ⊗ (0, dθ u)``), linear in the output,
-    so the canonical sign carries over. Autodiff through the normalization, ``atan2``s, stacks
-    and slices made the reverse pass ~3× the forward one.
+    so the canonical sign carries over. The angle tangents are stored once (``_materialized``)
+    before the output's stack: XLA otherwise re-evaluated them, and in reverse mode their
+    cotangents, inside each output component's scalar code. Against autodiff through the
+    normalization, ``atan2``s, stacks and slices (A/B, 10^6 rotations, clamp+VJP): float32
+    204–216 -> 151–176 ns, float64 354–367 -> 276–293 ns.
     """
     return _euler_box_out(q, lower, upper, seq)[0]
 
