@@ -8,11 +8,11 @@ All figures come from one run on one machine, side by side:
   of ``jit(vjp of clamp)`` (forward + reverse pass w.r.t. q), their ratio, NaN count in the VJP;
   each the best of 20 (n <= 1e4) or 5 rounds that run the floor, clamp and VJP in turn;
 - the floor: an elementwise pass (read (n, 4), write (n, 4): ``q * 1.0001``) on the same array;
-- compile time of ``jit(vmap(clamp))``, single-rotation latency (jitted, dispatch included;
-  also with ``jax_cpu_enable_async_dispatch=False``, measured in a subprocess, and XLA's flop
-  estimate, which decides whether PJRT's CPU client runs the call inline), peak memory at 1e6
-  from XLA's memory analysis (arguments + outputs + temporaries), as a multiple of the input
-  array's size;
+- compile time of ``jit(vmap(clamp))`` (in the run, and in a fresh process), single-rotation
+  latency (jitted, dispatch included; also with ``jax_cpu_enable_async_dispatch=False``,
+  measured in a subprocess, and XLA's flop estimate, which decides whether PJRT's CPU client
+  runs the call inline), peak memory at 1e6 from XLA's memory analysis (arguments + outputs +
+  temporaries), as a multiple of the input array's size;
 - a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
   writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
   timed on the same data, and its agreement with the JAX result;
@@ -127,11 +127,16 @@ def _latency(lim, dtype, reps=200):
     return float(np.median(lat)), float(np.percentile(lat, 90)), float((cost or {}).get("flops", float("nan")))
 
 
-def compile_and_latency(name, lim, dtype):
+def _compile_time(lim, dtype):
+    """Seconds to trace, lower and compile ``jit(vmap(lim.clamp))`` for 1000 rotations."""
     qb = _data(1000, dtype)
     t0 = time.perf_counter()
     jax.jit(jax.vmap(lim.clamp)).lower(qb).compile()
-    t_compile = time.perf_counter() - t0
+    return time.perf_counter() - t0
+
+
+def compile_and_latency(name, lim, dtype):
+    t_compile = _compile_time(lim, dtype)
     med, p90, flops = _latency(lim, dtype)
     return {"limit": name, "dtype": np.dtype(dtype).name, "compile_s": t_compile,
             "latency_us_median": med * 1e6, "latency_us_p90": p90 * 1e6, "flops_n1": flops}
@@ -140,7 +145,9 @@ def compile_and_latency(name, lim, dtype):
 def sync_latencies(quick: bool) -> dict:
     """Single-rotation latency with ``jax_cpu_enable_async_dispatch=False`` (every call inline
     in the caller's thread). The flag is read when the CPU client is created, so this runs in a
-    fresh interpreter: ``python -m experiments.bench --sync-latency-only``."""
+    fresh interpreter: ``python -m experiments.bench --sync-latency-only``. The compile time is
+    measured there too, first for each limit: a process that has compiled only the limits
+    before it (in the main run each compile follows that limit's 10^6 timings)."""
     cmd = [sys.executable, "-m", "experiments.bench", "--sync-latency-only"] + (["--quick"] if quick else [])
     res = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -151,8 +158,11 @@ def _sync_latency_main(quick: bool) -> None:
     lims = limits()
     if quick:
         lims = {k: lims[k] for k in _QUICK}
-    out = {f"{name}|{np.dtype(dt).name}": _latency(lim, dt)[0] * 1e6
-           for name, lim in lims.items() for dt in (np.float32, np.float64)}
+    out = {}
+    for name, lim in lims.items():
+        for dt in (np.float32, np.float64):
+            t_compile = _compile_time(lim, dt)
+            out[f"{name}|{np.dtype(dt).name}"] = {"latency_us": _latency(lim, dt)[0] * 1e6, "compile_s": t_compile}
     print(json.dumps(out))
 
 
@@ -267,7 +277,8 @@ def main(argv=None):
             progress(f"{name} {np.dtype(dtype).name}")
     sync = sync_latencies(quick)
     for lr in lat:
-        lr["latency_us_sync_dispatch"] = sync[f"{lr['limit']}|{lr['dtype']}"]
+        fresh = sync[f"{lr['limit']}|{lr['dtype']}"]
+        lr["latency_us_sync_dispatch"], lr["compile_s_fresh_process"] = fresh["latency_us"], fresh["compile_s"]
     progress("latency with synchronous dispatch")
     base = numpy_baseline(1000 if quick else 1_000_000)
     by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
@@ -277,15 +288,18 @@ def main(argv=None):
     print(f"\nns per rotation at n = {big} (floor: elementwise pass over the same (n, 4) array), "
           f"{jax.devices()[0].device_kind}")
     print(f"{'limit':<30} {'dtype':>7} {'floor':>6} {'clamp':>8} {'c/floor':>7} {'+VJP':>8} {'vjp/c':>6} "
-          f"{'NaN':>4} {'peak/in':>7} {'compile s':>9} {'lat µs':>7} {'sync µs':>7} {'flops':>6}")
+          f"{'NaN':>4} {'peak/in':>7} {'compile s':>9} {'fresh':>5} {'lat µs':>7} {'sync µs':>7} {'flops':>6}")
     for r in rows:
         if r["n"] != big:
             continue
         lr = next(x for x in lat if x["limit"] == r["limit"] and x["dtype"] == r["dtype"])
         print(f"{r['limit']:<30} {r['dtype']:>7} {r['floor_ns']:6.2f} {r['clamp_ns']:8.1f} "
               f"{r['clamp_over_floor']:7.1f} {r['vjp_ns']:8.1f} {r['vjp_over_clamp']:6.2f} {r['vjp_nan']:>4} "
-              f"{r.get('peak_over_input', float('nan')):7.1f} {lr['compile_s']:9.2f} {lr['latency_us_median']:7.1f} "
+              f"{r.get('peak_over_input', float('nan')):7.1f} {lr['compile_s']:9.2f} "
+              f"{lr['compile_s_fresh_process']:5.2f} {lr['latency_us_median']:7.1f} "
               f"{lr['latency_us_sync_dispatch']:7.1f} {lr['flops_n1']:6.0f}")
+    print("compile s: trace + lower + compile of jit(vmap(clamp)), 1000 rotations, after the limit's timings; "
+          "fresh: the same in a fresh process (with the sync latencies).")
     print("lat µs: default dispatch; sync µs: with jax_cpu_enable_async_dispatch=False (a fresh process). "
           "flops: XLA's estimate for one rotation; PJRT's CPU client runs calls under 1000 inline, "
           "others on a worker thread.")

@@ -54,3 +54,4 @@ def test_bench_quick():
     assert len(res["scaling_n"]) == 3 and len(res["scaling_joints"]) == 2
     for lr in res["compile_latency"]:
         assert lr["latency_us_sync_dispatch"] > 0 and lr["flops_n1"] > 0
+        assert 0 < lr["compile_s_fresh_process"] < 60
