@@ -494,10 +494,14 @@ class EulerBox(JointLimit):
     clamp.__doc__ = JointLimit.clamp.__doc__
 
 
-def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str) -> tuple[Array, tuple]:
+def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: bool = False) -> tuple[Array, tuple]:
     """``EulerBox._clamp`` of canonical unit ``qn``: the clamped rotation ``(..., 4)`` (not
     canonical), and what its derivative needs: the clamped half angles' cosines and sines, the
-    masks where each angle is inside its range, the gimbal-lock masks."""
+    masks where each angle is inside its range, the gimbal-lock masks.
+
+    ``store``: the cosines and sines stored once (``_materialized``), for the derivative, whose
+    forward and reverse passes read them in four more fusions (10^6 float64, clamp+VJP A/B:
+    277 -> 216 ns). Not in the plain forward pass, where it is slower in float32 (66 -> 95 ns)."""
     e, lock0, lock_pi = _euler_parts([qn[..., i] for i in range(4)], _euler_layout(seq))
     first, free0 = _clamp_angle(e[0], lower[..., 0], upper[..., 0])
     mid = jnp.clip(e[1], lower[..., 1], upper[..., 1])
@@ -505,14 +509,16 @@ def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str) -> tuple[A
     third, free2 = _clamp_angle(e[2], lower[..., 2], upper[..., 2])
     half = jnp.stack([first, mid, third], -1) / 2
     c, s = jnp.cos(half), jnp.sin(half)
+    if store:
+        c, s = _materialized(c), _materialized(s)
     c, s = [c[..., n] for n in range(3)], [s[..., n] for n in range(3)]
     return jnp.stack(_euler_quat(c, s, seq), -1), (c, s, (free0, free1, free2), lock0, lock_pi)
 
 
-def _euler_box_out(q: Array, lower: Array, upper: Array, seq: str) -> tuple[Array, tuple]:
+def _euler_box_out(q: Array, lower: Array, upper: Array, seq: str, store: bool = False) -> tuple[Array, tuple]:
     """``EulerBox.clamp`` and the auxiliaries of :func:`_euler_box_parts`, plus the valid mask."""
     qn = _prepare(q)
-    out, aux = _euler_box_parts(qn, lower, upper, seq)
+    out, aux = _euler_box_parts(qn, lower, upper, seq, store)
     return _nan_where_invalid(qn, quat_canonical(out)), aux + (~jnp.isnan(qn[..., 0]),)
 
 
@@ -538,11 +544,11 @@ def _euler_box_clamp_jvp(seq, primals, tangents):
     q, lower, upper = primals
     dq, dlo, dhi = tangents
     if _is_zero(dlo) and _is_zero(dhi):
-        out, aux = _euler_box_out(q, lower, upper, seq)
+        out, aux = _euler_box_out(q, lower, upper, seq, True)
         tan = jnp.zeros_like(out)
     else:  # one evaluation gives the output, the auxiliaries and the limits' tangent
         dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
-        out, tan, aux = jax.jvp(lambda lo, hi: _euler_box_out(q, lo, hi, seq), (lower, upper),
+        out, tan, aux = jax.jvp(lambda lo, hi: _euler_box_out(q, lo, hi, seq, True), (lower, upper),
                                 (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
     if not _is_zero(dq):
         tan = tan + _euler_box_q_tangent(q, dq, out, aux, seq)
