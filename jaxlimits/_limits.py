@@ -501,7 +501,7 @@ def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: boo
 
     ``store``: the cosines and sines stored once (``_materialized``), for the derivative, whose
     forward and reverse passes read them in four more fusions (10^6 float64, clamp+VJP A/B:
-    277 -> 216 ns). Not in the plain forward pass, where it is slower in float32 (66 -> 95 ns)."""
+    271–277 -> 216–223 ns). Not in the plain forward pass, where it is slower in float32 (66 -> 95 ns)."""
     e, lock0, lock_pi = _euler_parts([qn[..., i] for i in range(4)], _euler_layout(seq))
     first, free0 = _clamp_angle(e[0], lower[..., 0], upper[..., 0])
     mid = jnp.clip(e[1], lower[..., 1], upper[..., 1])
@@ -533,8 +533,9 @@ def _euler_box_clamp(q: Array, lower: Array, upper: Array, seq: str) -> Array:
     so the canonical sign carries over. The angle tangents are stored once (``_materialized``)
     before the output's stack: XLA otherwise re-evaluated them, and in reverse mode their
     cotangents, inside each output component's scalar code. Against autodiff through the
-    normalization, ``atan2``s, stacks and slices (A/B, 10^6 rotations, clamp+VJP): float32
-    204–216 -> 151–176 ns, float64 354–367 -> 276–293 ns.
+    normalization, ``atan2``s, stacks and slices (A/B, 10^6 rotations, clamp+VJP, with the
+    stored cosines and sines of :func:`_euler_box_parts`): float32 204–216 -> 146–176 ns,
+    float64 354–367 -> 216–223 ns.
     """
     return _euler_box_out(q, lower, upper, seq)[0]
 
