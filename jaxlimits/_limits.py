@@ -806,14 +806,24 @@ class ConvexHull(JointLimit):
 
     def _clamp(self, q):
         hull = Polytope(self.points.astype(q.dtype))
-
-        def clamp_vec(v):
-            return _vec_to_quat_onto_ball(project_convex(v, hull, max_iters=self.max_iters))
-
         # the whole clamp chunk by chunk (the hull is one for all rotations, nothing to broadcast):
         # the two clamps of ±v and their quaternions then never exist at full size
-        flat = _chunked(lambda x: _closer_of_antipodes(x, clamp_vec), q.reshape(-1, 4))
+        flat = _chunked(lambda x: self._clamp_flat(x, hull), q.reshape(-1, 4))
         return flat.reshape(q.shape)
+
+    def _clamp_flat(self, q, hull):
+        # As _closer_of_antipodes, with both queries in one GJK batch: v, and -v where w is near
+        # 0, elsewhere the hull's vertex s(e_x), where GJK starts and so stops at once (inside).
+        # One loop, run as long as the slower of the two: a single rotation takes ~half the GJK
+        # iterations of two passes, one after the other.
+        v = q[:, 1:]
+        near0 = q[:, 0] <= 4 * math.sqrt(_eps(q.dtype))
+        start = hull.support(jnp.eye(3, dtype=q.dtype)[0])
+        alt = jnp.where(near0[:, None], -v, start)
+        c = project_convex(jnp.concatenate([v, alt]), hull, max_iters=self.max_iters)
+        o, o_alt = jnp.split(_vec_to_quat_onto_ball(c), 2)
+        closer = near0 & (jnp.abs(_sum_last(q * o_alt)) > jnp.abs(_sum_last(q * o)))
+        return jnp.where(closer[:, None], o_alt, o)
 
 
 _SPACE_BOUND = {"qvec": 1.0, "expmap": PI, "mrp": 1.0}

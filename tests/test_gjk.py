@@ -265,6 +265,29 @@ def test_convex_hull_limit_by_hand():
     assert float(_VIOL(lim, _qvec_quat(corners)).max()) <= 1e-12
 
 
+def test_convex_hull_at_angle_pi_takes_the_closer_antipode():
+    # At w = 0, v and -v are the same rotation; a hull that reaches -v but not v must clamp to
+    # that rotation itself (the clamp of -v), here a vertex at -v plus points around it. Rows:
+    # exactly w = 0, w just above 0 (within the 4·sqrt(eps) band), and a rotation away from
+    # angle π whose clamp is the plain one. Batched with other rotations and alone (n = 1).
+    u = np.array([0.6, 0.8, 0.0])
+    pts = np.concatenate([-u[None], -0.5 * u + 0.2 * np.eye(3)])
+    lim = jl.ConvexHull(pts)
+    q = np.array([[0.0, *u], [1e-9, *u], [0.5, 0.5, 0.5, 0.5]])
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    got = np.asarray(_CLAMP(lim, jnp.asarray(q)))
+    # rows 0 and 1: the rotation itself (up to the double cover)
+    for i in (0, 1):
+        assert min(np.abs(got[i] - q[i]).max(), np.abs(got[i] + q[i]).max()) <= 1e-8
+    assert float(_VIOL(lim, jnp.asarray(q[:2])).max()) <= 1e-7
+    # row 2: the hull's closest point to its own v (w > 0), its w rebuilt
+    c = np.asarray(jl.project_convex(jnp.asarray(q[2, 1:]), jl.Polytope(jnp.asarray(pts))))
+    np.testing.assert_allclose(got[2, 1:], c, atol=1e-12)
+    # one rotation at a time: the same
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(_CLAMP(lim, jnp.asarray(q[i]))), got[i], atol=1e-12)
+
+
 def test_swing_hull_matches_swing_twist_for_a_fine_polygon():
     # a 400-gon inscribed in the swing ellipse: its clamps lie inside the SwingTwist limit and
     # within an edge length (the polygon's closest point may be a vertex) of SwingTwist's clamps
