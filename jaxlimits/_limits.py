@@ -231,7 +231,9 @@ def _canonical_unit_jvp(primals, tangents):
     # broadcasts: their transposes are reductions, which XLA's CPU backend does not fuse.
     (q,), (dq,) = primals, tangents
     out = _canonical_unit(q)
-    n2 = _sum_last(q * q)  # the primal's sum of squares, in the same order
+    # the primal's sum of squares, in the same order and per component (as _sum_last(q * q),
+    # XLA stored the (..., 4) squares as an array: 6.8 ms of a 97 ms SwingTwist VJP at 10^6)
+    n2 = sum(q[..., i] * q[..., i] for i in range(4))
     ok = (n2 > 0) & jnp.isfinite(n2)
     k = _shared(_rsqrt(jnp.where(ok, n2, 1)))
     k = jnp.where(_canonical_sign(q) < 0, -k, k)
