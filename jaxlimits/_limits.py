@@ -410,17 +410,21 @@ def _is_zero(t) -> bool:
     return type(t) is SymbolicZero
 
 
+def _limits_jvp(f, lower, upper, dlo, dhi):
+    """``f(lower, upper) -> (out, aux)`` and out's tangent along the limits' tangents (symbolic
+    zeros allowed): ``(out, tan, aux)``, from one evaluation; f alone when both are zero."""
+    if _is_zero(dlo) and _is_zero(dhi):
+        out, aux = f(lower, upper)
+        return out, jnp.zeros_like(out), aux
+    dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
+    return jax.jvp(f, (lower, upper), (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
+
+
 @functools.partial(_hinge_clamp.defjvp, symbolic_zeros=True)
 def _hinge_clamp_jvp(axis, primals, tangents):
     q, lower, upper = primals
     dq, dlo, dhi = tangents
-    if _is_zero(dlo) and _is_zero(dhi):
-        out, free = _hinge_parts(q, lower, upper, axis)
-        tan = jnp.zeros_like(out)
-    else:  # one evaluation gives the output, the mask and the limits' tangent
-        dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
-        out, tan, free = jax.jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis), (lower, upper),
-                                 (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
+    out, tan, free = _limits_jvp(lambda lo, hi: _hinge_parts(q, lo, hi, axis), lower, upper, dlo, dhi)
     if not _is_zero(dq):
         tan = tan + _hinge_q_tangent(q, dq, free, axis)
     return out, tan
@@ -546,13 +550,7 @@ def _euler_box_clamp(q: Array, lower: Array, upper: Array, seq: str) -> Array:
 def _euler_box_clamp_jvp(seq, primals, tangents):
     q, lower, upper = primals
     dq, dlo, dhi = tangents
-    if _is_zero(dlo) and _is_zero(dhi):
-        out, aux = _euler_box_out(q, lower, upper, seq, True)
-        tan = jnp.zeros_like(out)
-    else:  # one evaluation gives the output, the auxiliaries and the limits' tangent
-        dense = lambda x, t: jnp.zeros_like(x) if _is_zero(t) else t  # noqa: E731
-        out, tan, aux = jax.jvp(lambda lo, hi: _euler_box_out(q, lo, hi, seq, True), (lower, upper),
-                                (dense(lower, dlo), dense(upper, dhi)), has_aux=True)
+    out, tan, aux = _limits_jvp(lambda lo, hi: _euler_box_out(q, lo, hi, seq, True), lower, upper, dlo, dhi)
     if not _is_zero(dq):
         tan = tan + _euler_box_q_tangent(q, dq, out, aux, seq)
     return out, tan
@@ -707,6 +705,12 @@ class EllipticCylinder(JointLimit):
         return qvec_to_quat(jnp.stack(comp, -1))
 
 
+def _near_angle_pi(q: Array) -> Array:
+    """Canonical q with w within 4·sqrt(eps) of 0 (the noise level of w = sqrt(1 - |v|²)),
+    where v and -v are both candidates."""
+    return q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))
+
+
 def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
     """``clamp_vec(v)`` of the quaternion vector, and at w = 0 also of -v, the closer of the two.
 
@@ -718,7 +722,7 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
     # code and compile time, same work. v is read from outside and the loop carries only the
     # chosen clamp: neither ±v nor the two clamps are ever stacked.
     v = q[..., 1:]
-    near0 = q[..., 0] <= 4 * math.sqrt(_eps(q.dtype))
+    near0 = _near_angle_pi(q)
 
     def step(carry, s):
         o_prev, d_prev = carry
@@ -819,7 +823,7 @@ class ConvexHull(JointLimit):
         # One loop, run as long as the slower of the two: a single rotation takes ~half the GJK
         # iterations of two passes, one after the other.
         v = q[:, 1:]
-        near0 = q[:, 0] <= 4 * math.sqrt(_eps(q.dtype))
+        near0 = _near_angle_pi(q)
         start = hull.support(jnp.eye(3, dtype=q.dtype)[0])
         alt = jnp.where(near0[:, None], -v, start)
         c = project_convex(jnp.concatenate([v, alt]), hull, max_iters=self.max_iters)
