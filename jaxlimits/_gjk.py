@@ -131,7 +131,13 @@ class Polytope(ConvexShape):
         self.vertices = v
 
     def support(self, u):
-        return self.vertices[jnp.argmax(self.vertices @ u)]
+        # Per coordinate, not ``vertices[argmax(vertices @ u)]``: the loop then reads d arrays of
+        # n numbers instead of one (n, d) array. XLA's CPU runtime runs a thunk sequence inline
+        # only while every buffer it touches is <= 512 bytes; (32, 3) float64 vertices are 768,
+        # and the GJK loop's ~130 kernels per iteration each went through the thread pool.
+        cols = [self.vertices[:, j] for j in range(self.vertices.shape[-1])]
+        i = jnp.argmax(sum(c * u[j] for j, c in enumerate(cols)))
+        return jnp.stack([c[i] for c in cols])
 
     @property
     def dim(self):
