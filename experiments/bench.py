@@ -66,8 +66,9 @@ def limits() -> dict[str, jl.JointLimit]:
 
 
 def _reps(n):
-    # at 1e6 the clamp / VJP ratios need more than 2 rounds: this VM drifts by ±30% between calls
-    return 20 if n <= 10_000 else (5 if n <= 1_000_000 else 2)
+    # at 1e6 the clamp / VJP ratios need more than 2 rounds: this VM drifts by ±30% between calls;
+    # with 5 rounds one lucky clamp round still moved a ratio from 2.3-2.4 (in-process A/B) to 3.0
+    return 20 if n <= 10_000 else (9 if n <= 1_000_000 else 2)
 
 
 def _data(n, dtype, seed=0):
