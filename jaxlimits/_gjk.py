@@ -131,10 +131,11 @@ class Polytope(ConvexShape):
         self.vertices = v
 
     def support(self, u):
-        # Per coordinate, not ``vertices[argmax(vertices @ u)]``: the loop then reads d arrays of
-        # n numbers instead of one (n, d) array. XLA's CPU runtime runs a thunk sequence inline
-        # only while every buffer it touches is <= 512 bytes; (32, 3) float64 vertices are 768,
-        # and the GJK loop's ~130 kernels per iteration each went through the thread pool.
+        # Per coordinate, not ``vertices[argmax(vertices @ u)]``: constant vertices then fold
+        # into d arrays of n numbers instead of one (n, d) array. XLA's CPU runtime runs a thunk
+        # sequence inline only while every buffer it touches is <= 512 bytes; (32, 3) float64
+        # vertices are 768, and the GJK loop's ~130 kernels per iteration each went through the
+        # thread pool. (Vertices that are a jit argument still enter the loop as one array.)
         cols = [self.vertices[:, j] for j in range(self.vertices.shape[-1])]
         i = jnp.argmax(sum(c * u[j] for j, c in enumerate(cols)))
         return jnp.stack([c[i] for c in cols])
