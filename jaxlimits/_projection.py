@@ -52,9 +52,10 @@ __all__ = [
 ]
 
 # Fixed Newton step counts (after the first step from hi), by (dimension, dtype): the smallest
-# count that reached the rounding floor on 10^6 hard-set points (6, 8, 11, 13; measured by
-# experiments.bench_projection) plus one step of margin.
-_STEPS = {(2, "float32"): 7, (2, "float64"): 9, (3, "float32"): 12, (3, "float64"): 14}
+# count that reaches the rounding floor on 1.25·10^6 hard-set points (5, 7, 8, 9; measured by
+# experiments.bench_projection, whose table lists the error at every count), plus one step of
+# margin. One step is ~1 ns per point of the 2D float32 projection at 10^6 points.
+_STEPS = {(2, "float32"): 6, (2, "float64"): 8, (3, "float32"): 9, (3, "float64"): 10}
 
 
 def default_steps(dim: int, dtype) -> int:
@@ -94,7 +95,8 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
     # backend a divide read along several paths ends a fusion and is written out as a full
     # array; with _shared the whole step is one loop fusion.
     inv = [_shared(1 / (ri * ri + t)) for ri in r]
-    a = [(ri * pi * di) ** 2 for ri, pi, di in zip(r, pa, inv)]
+    rho = [_shared(ri * pi * di) for ri, pi, di in zip(r, pa, inv)]  # sqrt(A_i) >= 0
+    a = [x * x for x in rho]
     wa = [ai * di for ai, di in zip(a, inv)]
     eps = jnp.finfo(t.dtype).eps
     # S_I above tiny / eps²: then the numerator (σ − τ)·S_I·(1 − S_O) >= |σ − τ|·tiny/eps is
@@ -106,7 +108,9 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
         rest = [j for j in range(n) if j not in sub]
         si = sum(a[i] for i in sub)
         valid = si > small
-        sg = _shared(jnp.sqrt(si))
+        # σ = sqrt(S_I); for one axis it is ρ_i itself (no square root: 2D 5 -> 3 per step,
+        # 3D 13 -> 10)
+        sg = rho[sub[0]] if len(sub) == 1 else _shared(jnp.sqrt(si))
         wi = sum(wa[i] for i in sub)
         if rest:
             om = 1 - sum(a[j] for j in rest)
