@@ -14,9 +14,14 @@ of the transforms, one per non-empty subset I of the axes,
     Ψ_I(t) = (Σ_{i∈I} A_i)^(−1/2) − (1 − Σ_{j∉I} A_j)^(−1/2)
 
 (Ψ_all = S^(−1/2) − 1 with S = Σ A_i; Ψ_{i} is linear in t when only axis i carries weight), each
-valid where its square roots are, clipped to the bracket [lo, hi] with
-lo = max(0, max_i(r_i|p_i| − r_i²)) and hi = |r ∘ p|. The first step is taken from hi: from the
-right, every concave step lands left of the root, so the largest is the best start.
+valid where its square roots are. The iteration starts at the lower bound
+lo = max(0, max_i(r_i|p_i| − r_i²)) <= t*, so every step is taken from the left and stays left of
+the root: no clipping, and nothing but t changes from step to step. (At lo, S >= 1, so Ψ_all is
+always valid and the first step is never 0.) Steps to the rounding floor on the hard sets
+(bench_projection, 1.25·10^6 points), float32 / float64: 2D 6 / 7, 3D 8 / 9, against 6 / 8 and
+9 / 10 step evaluations for the earlier start (a first step from hi = |r ∘ p|, every step
+clipped to [lo, hi]). The warm start (``t0``) may lie right of the root, where a step can land
+far left, so that path clips every step to [lo, hi].
 
 A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop); the default
 counts were chosen from the worst case measured by ``experiments.bench_projection`` on the hard
@@ -51,15 +56,17 @@ __all__ = [
     "default_steps",
 ]
 
-# Fixed Newton step counts (after the first step from hi), by (dimension, dtype): the smallest
-# count that reaches the rounding floor on 1.25·10^6 hard-set points (5, 7, 8, 9; measured by
-# experiments.bench_projection, whose table lists the error at every count), plus one step of
-# margin. One step is ~1 ns per point of the 2D float32 projection at 10^6 points.
+# Fixed Newton step counts from lo, by (dimension, dtype): the smallest count that reaches the
+# rounding floor on 1.25·10^6 hard-set points (2D 6 / 7, 3D 8 / 9 in float32 / float64; measured
+# by experiments.bench_projection, whose table lists the error at every count), plus one step of
+# margin; none for 2D float32, where 5 steps already reach 4.1e-7 of the largest radius against
+# a floor of 3.1e-7. One step costs ~1 ns per point of the 2D float32 projection at 10^6 points.
 _STEPS = {(2, "float32"): 6, (2, "float64"): 8, (3, "float32"): 9, (3, "float64"): 10}
 
 
 def default_steps(dim: int, dtype) -> int:
-    """Fixed Newton step count used by :func:`project_ellipse` (dim 2) / ellipsoid (dim 3)."""
+    """Fixed Newton step count used by :func:`project_ellipse` (dim 2) / ellipsoid (dim 3); the
+    steps start at the lower bound of the multiplier."""
     name = jnp.dtype(dtype).name
     return _STEPS[(dim, "float64" if name == "float64" else "float32")]
 
@@ -79,8 +86,8 @@ def _bounds(pa: list[Array], r: list[Array]) -> tuple[Array, Array]:
     return lo, jnp.maximum(hi, lo)
 
 
-def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Array:
-    """One safeguarded max-of-concave-transforms Newton step (forward only).
+def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
+    """One max-of-concave-transforms Newton step (forward only), unclipped.
 
     With σ = sqrt(S_I), τ = sqrt(1 − S_O) and w_I = Σ_I A_i/(r_i² + t), the Newton step of
     Ψ_I = 1/σ − 1/τ is −Ψ_I/Ψ_I' = (σ − τ)·σ²τ² / (w_I τ³ + w_O σ³): written in σ and τ it needs
@@ -101,7 +108,7 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
     eps = jnp.finfo(t.dtype).eps
     # S_I above tiny / eps²: then the numerator (σ − τ)·S_I·(1 − S_O) >= |σ − τ|·tiny/eps is
     # not flushed to zero (XLA's CPU backend flushes subnormals) unless σ − τ is at rounding
-    # level; a zero step from hi, where every safe step is negative, would stall the iteration.
+    # level (a flushed step would stall the iteration).
     small = jnp.finfo(t.dtype).tiny / (eps * eps)
     best = jnp.full_like(t, -jnp.inf)
     for sub in _subsets(n):
@@ -124,18 +131,19 @@ def _step(t: Array, pa: list[Array], r: list[Array], lo: Array, hi: Array) -> Ar
         valid = valid & (den > 0)
         step = num / jnp.where(valid, den, 1)
         best = jnp.maximum(best, jnp.where(valid, step, -jnp.inf))
-    best = jnp.where(jnp.isneginf(best), 0, best)
-    return jnp.clip(t + best, lo, hi)
+    return t + jnp.where(jnp.isneginf(best), 0, best)
 
 
 def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
     lo, hi = _bounds(pa, r)
     if t0 is None:
-        # the first step is taken from hi, inside the loop (one traced copy of the step)
-        t, n_steps = hi, n_steps + 1
-    else:
-        t = jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi)
-    return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r, lo, hi), t)
+        # From lo, t is the only loop state that changes; the clipped form also carried lo and hi
+        # (2D: 6 arrays read per step, now 4). An infinite lo (a non-finite or overflowing
+        # r_i|p_i|) starts at NaN, so that every component of c comes out NaN.
+        t = jnp.where(lo < jnp.inf, lo, jnp.nan)
+        return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r), t)
+    t = jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi)
+    return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.clip(_step(t, pa, r), lo, hi), t)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -217,7 +225,8 @@ def project_ellipse(
     Args:
         point: ``(..., 2)``.
         radii: ``(..., 2)`` semi-axes, > 0 (non-positive radii give NaN). Broadcasts with point.
-        n_steps: Newton steps after the first; default per dtype (:func:`default_steps`).
+        n_steps: number of Newton steps (from the lower bound); default per dtype
+            (:func:`default_steps`).
 
     Returns:
         ``(..., 2)``: ``point`` itself if inside or on the boundary, else the closest boundary
@@ -262,9 +271,9 @@ def projection_stats(
 ) -> tuple[Array, Array, Array]:
     """Benchmark helper (not for the hot path): runs the same iteration until t stops moving.
 
-    Returns ``(c, t, steps)`` where ``steps (...)`` counts the Newton steps after the first one
-    from hi that still increase t by more than ``16 eps (min r² + t)`` (the iteration is monotone,
-    so the first that does not marks convergence), capped at ``max_steps``. Inside points: 0.
+    Returns ``(c, t, steps)`` where ``steps (...)`` counts the Newton steps from lo that still
+    increase t by more than ``16 eps (min r² + t)`` (the iteration is monotone, so the first that
+    does not marks convergence), capped at ``max_steps``. Inside points: 0.
     """
     point = _as_float(point)
     radii = _as_float(radii).astype(point.dtype)
@@ -275,9 +284,8 @@ def projection_stats(
     r = [radii[..., i] for i in range(n)]
     outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1
     pa = [jnp.abs(jnp.where(outside, pi, 2 * ri)) for pi, ri in zip(p, r)]
-    lo, hi = _bounds(pa, r)
+    lo, _ = _bounds(pa, r)
     eps = jnp.finfo(point.dtype).eps
-    t1 = _step(hi, pa, r, lo, hi)
     dmin = functools.reduce(jnp.minimum, [ri * ri for ri in r])
 
     def cond(state):
@@ -286,7 +294,7 @@ def projection_stats(
 
     def body(state):
         t, steps, k, done = state
-        tn = _step(t, pa, r, lo, hi)
+        tn = _step(t, pa, r)
         # The iteration is monotone from the left, so a step that does not increase t by more
         # than rounding noise (16 eps (min r² + t), measured) has converged.
         moved = (tn - t) > 16 * eps * (dmin + t)
@@ -294,7 +302,7 @@ def projection_stats(
         steps = steps + jnp.where(done, 0, 1)
         return tn, steps, k + 1, done
 
-    init = (t1, jnp.zeros(t1.shape, jnp.int32), 0, ~outside)
+    init = (lo, jnp.zeros(lo.shape, jnp.int32), 0, ~outside)
     t, steps, _, _ = jax.lax.while_loop(cond, body, init)
     # A step that moved counts; the final step that did not move does not.
     c = jnp.stack([jnp.where(outside, ri * ri * pi / (ri * ri + t), pi) for ri, pi in zip(r, p)], -1)
