@@ -163,13 +163,17 @@ def _outside_jvp(n_steps, primals, tangents):
     p, r, t0 = primals
     dp, dr, _ = tangents
     c, t = _outside(p, r, t0, n_steps)
-    den = [ri * ri + t for ri in r]
-    rho = [ri * pi / di for ri, pi, di in zip(r, p, den)]
-    drho = [(dri * pi + ri * dpi - 2 * rhoi * ri * dri) / di
-            for ri, pi, di, rhoi, dpi, dri in zip(r, p, den, rho, dp, dr)]
-    dt = sum(a * b for a, b in zip(rho, drho)) / sum(a * a / di for a, di in zip(rho, den))
-    dc = tuple((ri * ri * dpi + 2 * ri * pi * dri - ci * (dt + 2 * ri * dri)) / di
-               for ri, pi, di, ci, dpi, dri in zip(r, p, den, c, dp, dr))
+    # One reciprocal per axis and one for Σ ρ_i²/(r_i² + t), the rest products (the primal's
+    # c uses the same reciprocals): the divides were 2n + 1 on the primal side and 2n + 1 more in
+    # the tangent (reverse mode: in the cotangent), each written out as an array.
+    inv = [_shared(1 / (ri * ri + t)) for ri in r]
+    rho = [ri * pi * ki for ri, pi, ki in zip(r, p, inv)]
+    drho = [(dri * pi + ri * dpi - 2 * rhoi * ri * dri) * ki
+            for ri, pi, ki, rhoi, dpi, dri in zip(r, p, inv, rho, dp, dr)]
+    inv_w = _shared(1 / sum(a * a * ki for a, ki in zip(rho, inv)))
+    dt = sum(a * b for a, b in zip(rho, drho)) * inv_w
+    dc = tuple((ri * ri * dpi + 2 * ri * pi * dri - ci * (dt + 2 * ri * dri)) * ki
+               for ri, pi, ki, ci, dpi, dri in zip(r, p, inv, c, dp, dr))
     return (c, t), (dc, dt)
 
 
