@@ -124,7 +124,7 @@ def main(argv=None):
             ks = list(r["err_by_fixed_steps"])
             ax.semilogy([int(k) for k in ks], [max(v, 1e-17) for v in r["err_by_fixed_steps"].values()],
                         "o-", label=f"{r['dim']}D {r['dtype']}")
-        ax.set_xlabel("fixed Newton steps (after the first from hi)")
+        ax.set_xlabel("fixed Newton steps (from the lower bound)")
         ax.set_ylabel("max closest-point error / max r")
         ax.set_title("Projection accuracy vs step count (hard set)")
         ax.legend()
