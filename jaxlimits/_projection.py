@@ -164,8 +164,8 @@ def _outside_jvp(n_steps, primals, tangents):
     dp, dr, _ = tangents
     c, t = _outside(p, r, t0, n_steps)
     # One reciprocal per axis and one for Σ ρ_i²/(r_i² + t), the rest products (the primal's
-    # c uses the same reciprocals): the divides were 2n + 1 on the primal side and 2n + 1 more in
-    # the tangent (reverse mode: in the cotangent), each written out as an array.
+    # c uses the same reciprocals): with the divides written out there were 2n + 1 on the
+    # primal side and 2n + 1 more in the tangent (in reverse mode, in the cotangent).
     inv = [_shared(1 / (ri * ri + t)) for ri in r]
     rho = [ri * pi * ki for ri, pi, ki in zip(r, p, inv)]
     drho = [(dri * pi + ri * dpi - 2 * rhoi * ri * dri) * ki
