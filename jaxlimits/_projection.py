@@ -75,10 +75,22 @@ def _subsets(n: int) -> list[tuple[int, ...]]:
     return [s for k in range(1, n + 1) for s in itertools.combinations(range(n), k)]
 
 
+def _lower(pa: list[Array], r: list[Array]) -> Array:
+    """lo = max(0, max_i(r_i|p_i| − r_i²)) <= t* (each term of F is <= 1 at the root)."""
+    return jnp.maximum(functools.reduce(jnp.maximum, [ri * pi - ri * ri for ri, pi in zip(r, pa)]), 0)
+
+
+def _cold_start(pa: list[Array], r: list[Array]) -> Array:
+    """Where the cold iteration starts: lo, or NaN where lo is infinite (a non-finite or
+    overflowing r_i|p_i|), so that every component of c comes out NaN."""
+    lo = _lower(pa, r)
+    return jnp.where(lo < jnp.inf, lo, jnp.nan)
+
+
 def _bounds(pa: list[Array], r: list[Array]) -> tuple[Array, Array]:
+    """The bracket [lo, hi] of t*, hi = |r ∘ p| (the warm start's clip)."""
+    lo = _lower(pa, r)
     rp = [ri * pi for ri, pi in zip(r, pa)]
-    lo = functools.reduce(jnp.maximum, [x - ri * ri for x, ri in zip(rp, r)])
-    lo = jnp.maximum(lo, 0)
     m = functools.reduce(jnp.maximum, rp)
     m_safe = jnp.where(m > 0, m, 1)
     inv_m = _shared(1 / m_safe)
@@ -135,13 +147,11 @@ def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
 
 
 def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
-    lo, hi = _bounds(pa, r)
     if t0 is None:
-        # From lo, t is the only loop state that changes; the clipped form also carried lo and hi
-        # (2D: 6 arrays read per step, now 4). An infinite lo (a non-finite or overflowing
-        # r_i|p_i|) starts at NaN, so that every component of c comes out NaN.
-        t = jnp.where(lo < jnp.inf, lo, jnp.nan)
-        return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r), t)
+        # From lo, t is the only loop state that changes: in 2D the loop carries t and 4 hoisted
+        # arrays (r_i², r_i|p_i|), where the clipped form also carried lo and hi.
+        return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r), _cold_start(pa, r))
+    lo, hi = _bounds(pa, r)
     t = jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi)
     return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.clip(_step(t, pa, r), lo, hi), t)
 
@@ -288,7 +298,7 @@ def projection_stats(
     r = [radii[..., i] for i in range(n)]
     outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1
     pa = [jnp.abs(jnp.where(outside, pi, 2 * ri)) for pi, ri in zip(p, r)]
-    lo, _ = _bounds(pa, r)
+    t0 = _cold_start(pa, r)
     eps = jnp.finfo(point.dtype).eps
     dmin = functools.reduce(jnp.minimum, [ri * ri for ri in r])
 
@@ -306,7 +316,7 @@ def projection_stats(
         steps = steps + jnp.where(done, 0, 1)
         return tn, steps, k + 1, done
 
-    init = (lo, jnp.zeros(lo.shape, jnp.int32), 0, ~outside)
+    init = (t0, jnp.zeros(t0.shape, jnp.int32), 0, ~outside)
     t, steps, _, _ = jax.lax.while_loop(cond, body, init)
     # A step that moved counts; the final step that did not move does not.
     c = jnp.stack([jnp.where(outside, ri * ri * pi / (ri * ri + t), pi) for ri, pi in zip(r, p)], -1)
@@ -332,7 +342,7 @@ def project_optimistix(point: ArrayLike, radii: ArrayLike, *, rtol=None, atol=No
     atol = 4 * eps if atol is None else atol
     outside = jnp.sum((point / radii) ** 2) > 1
     ps = jnp.where(outside, point, 2 * radii)
-    lo, _ = _bounds([jnp.abs(x) for x in ps], [x for x in radii])
+    lo = _lower([jnp.abs(x) for x in ps], [x for x in radii])
 
     def fn(t, args):
         p_, r_ = args
