@@ -39,7 +39,7 @@ from ._maps import (
     _euler_quat,
     _euler_quat_tangent,
     _euler_tangent,
-    _expmap_scale_wn2,
+    _expmap_scale_unit,
     _expmap_ws,
     _parse_seq,
     _qvec_w,
@@ -300,10 +300,11 @@ def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
     if space == "mrp":  # v / (1 + w), w >= 0: one reciprocal for both components
         k = _shared(1 / (1 + w))
     else:
-        # expmap: 2·atan2(|v|, w)/|v| · v (series near 0), from the components: through a
-        # (..., 4) quaternion and _expmap_scale, XLA's flop estimate of a one-rotation clamp
-        # was 706, now 564 (VJP 1231 -> 1044)
-        k = _expmap_scale_wn2(w, a * a + b * b)
+        # expmap: 2·atan2(|v|, w)/|v| · v (series near 0), from the components of the unit
+        # swing (through a (..., 4) quaternion and _expmap_scale, XLA's flop estimate of a
+        # one-rotation clamp was 706, from the components 564, VJP 1231 -> 1044; with the unit
+        # form's series and derivatives, and _expmap_ws's, 537 and 960)
+        k = _expmap_scale_unit(w, a * a + b * b)
     return jnp.stack([a * k, b * k], -1)
 
 

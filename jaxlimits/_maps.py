@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -103,6 +104,32 @@ def _expmap_scale_wn2(w: Array, n2: Array) -> Array:
     return jnp.where(small, scale_small, 2 * jnp.arctan2(n, w) / n)
 
 
+@jax.custom_jvp
+def _expmap_scale_unit(w: Array, n2: Array) -> Array:
+    """:func:`_expmap_scale_wn2` for a unit quaternion (w² + n2 = 1, w >= 0): near 0 the series
+    of 2·arcsin(|v|)/|v| in n2 alone, 2(1 + n2/6 + 3n2²/40), with no divide by w.
+
+    Derivatives from the value k (custom_jvp; autodiff went through the atan2, square root and
+    divide again): on the unit sphere ∂k/∂w = −2 and ∂k/∂n2 = (2w − k)/(2 n2), the series'
+    (1/3 + 3 n2/10, ∂k/∂w = 0) near 0. The two forms are the same function on the sphere, and
+    the derivatives are exact along it (the tangents of a unit quaternion's components).
+    """
+    small = n2 < math.sqrt(_eps(n2.dtype))
+    n = jnp.sqrt(jnp.where(small, 1, n2))
+    x = jnp.where(small, n2, 0)
+    return jnp.where(small, 2 + x * (1 / 3 + x * (3 / 20)), 2 * jnp.arctan2(n, w) / n)
+
+
+@_expmap_scale_unit.defjvp
+def _expmap_scale_unit_jvp(primals, tangents):
+    (w, n2), (dw, dn2) = primals, tangents
+    k = _expmap_scale_unit(w, n2)
+    small = n2 < math.sqrt(_eps(n2.dtype))
+    dk_dn2 = jnp.where(small, 1 / 3 + jnp.where(small, n2, 0) * (3 / 10),
+                       (2 * w - k) / (2 * jnp.where(small, 1, n2)))
+    return k, dk_dn2 * dn2 + jnp.where(small, 0, -2) * dw
+
+
 def quat_to_axis_angle(q: ArrayLike) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
     """Unit axis ``(..., 3)`` and angle ``(...)`` in [0, π] of the canonical quaternion.
 
@@ -149,15 +176,33 @@ def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
     return jnp.concatenate([w[..., None], s[..., None] * r], axis=-1)
 
 
+@jax.custom_jvp
 def _expmap_ws(t2: Array) -> tuple[Array, Array]:
-    """(cos(θ/2), sin(θ/2)/θ) from t2 = θ², by series for small θ."""
-    eps = _eps(t2.dtype)
-    small = t2 < math.sqrt(eps)
-    t = jnp.sqrt(jnp.where(small, 1, t2))
-    ts = jnp.where(small, t2, 0)
-    w = jnp.where(small, 1 - ts / 8 + ts * ts / 384, jnp.cos(t / 2))
-    s = jnp.where(small, 0.5 - ts / 48 + ts * ts / 3840, jnp.sin(t / 2) / t)
+    """(cos(θ/2), sin(θ/2)/θ) from t2 = θ², by series for small θ.
+
+    Its derivatives in t2 are written from the values (custom_jvp): dw/dt2 = −s/4 and
+    ds/dt2 = (w/2 − s)/(2 t2) (the series' own derivative near 0), where autodiff went through
+    the cosine, sine, square root and divide again.
+    """
+    small, t, ts = _expmap_ws_parts(t2)
+    w = jnp.where(small, 1 + ts * (ts * (1 / 384) - 1 / 8), jnp.cos(t / 2))
+    s = jnp.where(small, 0.5 + ts * (ts * (1 / 3840) - 1 / 48), jnp.sin(t / 2) / t)
     return w, s
+
+
+def _expmap_ws_parts(t2: Array) -> tuple[Array, Array, Array]:
+    small = t2 < math.sqrt(_eps(t2.dtype))
+    return small, jnp.sqrt(jnp.where(small, 1, t2)), jnp.where(small, t2, 0)
+
+
+@_expmap_ws.defjvp
+def _expmap_ws_jvp(primals, tangents):
+    (t2,), (dt2,) = primals, tangents
+    w, s = _expmap_ws(t2)
+    small = t2 < math.sqrt(_eps(t2.dtype))
+    ds = jnp.where(small, jnp.where(small, t2, 0) * (1 / 1920) - 1 / 48,
+                   (w / 2 - s) / (2 * jnp.where(small, 1, t2)))
+    return (w, s), (-s / 4 * dt2, ds * dt2)
 
 
 def qvec_to_expmap(v: ArrayLike) -> Float[Array, "*batch 3"]:
