@@ -67,7 +67,9 @@ from ._swing_twist import (
     _NAMED,
     _clamp_angle,
     _clamp_half_angle,
+    _comp,
     _decompose,
+    _swing_parts,
     _twist_parts,
     _twist_quat,
     clamp_half_angle,
@@ -294,7 +296,7 @@ def _project_quadrants(point: Array, radii22: Array) -> Array:
 
 def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
     """Swing quaternion (its twist-axis component is 0) -> 2D point in the swing space."""
-    w, a, b = s[..., 0], s[..., 1 + jk[0]], s[..., 1 + jk[1]]
+    w, a, b = _comp(s, 0), _comp(s, 1 + jk[0]), _comp(s, 1 + jk[1])
     if space == "qvec":
         return jnp.stack([a, b], -1)
     if space == "mrp":  # v / (1 + w), w >= 0: one reciprocal for both components
@@ -625,8 +627,7 @@ class _SwingTwistBase(JointLimit):
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
         swing_first = self.order == "swing_twist"
-        s, _ = _decompose(q, axis, swing_first)
-        tw, tp = _twist_parts(q, axis)[:2]
+        s, (tw, tp, *_) = _swing_parts(tuple(q[..., i] for i in range(4)), axis, swing_first)
         tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
         tl = self.twist.astype(dtype)
         twist = [None] * 4

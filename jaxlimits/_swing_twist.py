@@ -40,13 +40,18 @@ def _axis_spec(twist_axis, dtype) -> int | Array:
     return a
 
 
-def _twist_parts(q: Array, axis: int | Array) -> tuple[Array, Array, Array, Array, Array]:
+def _comp(q, m: int) -> Array:
+    """Component m of q: an ``(..., 4)`` array or a tuple of its 4 components."""
+    return q[m] if isinstance(q, tuple) else q[..., m]
+
+
+def _twist_parts(q, axis: int | Array) -> tuple[Array, Array, Array, Array, Array]:
     """(tw, tp, n, inv, sing): the normalized twist (tw, tp) about the axis, n = |(w, v·a)|,
-    inv = 1/n (1 on the singular set)."""
-    w = q[..., 0]
-    p = q[..., 1 + axis] if isinstance(axis, int) else _sum_last(q[..., 1:] * axis)
+    inv = 1/n (1 on the singular set). ``q`` may be a tuple of components (int axis only)."""
+    w = _comp(q, 0)
+    p = _comp(q, 1 + axis) if isinstance(axis, int) else _sum_last(q[..., 1:] * axis)
     n2 = w * w + p * p
-    eps = _eps(q.dtype)
+    eps = _eps(w.dtype)
     sing = n2 <= eps * eps
     n2 = jnp.where(sing, 1, n2)
     n = jnp.sqrt(n2)
@@ -63,29 +68,36 @@ def _twist_quat(tw: Array, tp: Array, axis: int | Array) -> Array:
     return jnp.concatenate([tw[..., None], tp[..., None] * axis], axis=-1)
 
 
+def _swing_parts(q, axis: int, swing_first: bool) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+    """The swing's 4 components for a named axis, and :func:`_twist_parts` (``q`` an array or a
+    tuple of components: with a tuple, reverse mode sums each component's cotangent as one
+    array, where every slice of an array became a zero-padded (..., 4) array and an add)."""
+    parts = _twist_parts(q, axis)
+    _, _, n, inv, sing = parts
+    # Closed form of q ⊗ conj(twist) (or conj(twist) ⊗ q): the swing's component along the twist
+    # axis is exactly zero and its scalar part is exactly n.
+    j, k = (axis + 1) % 3, (axis + 2) % 3
+    w, vj, vk = _comp(q, 0), _comp(q, 1 + j), _comp(q, 1 + k)
+    p = _comp(q, 1 + axis)
+    sgn = 1 if swing_first else -1
+    sj = (w * vj - sgn * p * vk) * inv
+    sk = (w * vk + sgn * p * vj) * inv
+    cols = [None] * 4
+    cols[0] = n
+    cols[1 + axis] = jnp.zeros_like(n)
+    cols[1 + j] = sj
+    cols[1 + k] = sk
+    # Per component (a select over the stacked array would not fuse with what follows).
+    return tuple(jnp.where(sing, _comp(q, m), cols[m]) for m in range(4)), parts
+
+
 def _decompose(q: Array, axis: int | Array, swing_first: bool) -> tuple[Array, Array]:
-    tw, tp, n, inv, sing = _twist_parts(q, axis)
-    twist = _twist_quat(tw, tp, axis)
     if isinstance(axis, int):
-        # Closed form of q ⊗ conj(twist) (or conj(twist) ⊗ q): the swing's component along
-        # the twist axis is exactly zero and its scalar part is exactly n.
-        j, k = (axis + 1) % 3, (axis + 2) % 3
-        w, vj, vk = q[..., 0], q[..., 1 + j], q[..., 1 + k]
-        p = q[..., 1 + axis]
-        sgn = 1 if swing_first else -1
-        sj = (w * vj - sgn * p * vk) * inv
-        sk = (w * vk + sgn * p * vj) * inv
-        cols = [None] * 4
-        cols[0] = n
-        cols[1 + axis] = jnp.zeros_like(n)
-        cols[1 + j] = sj
-        cols[1 + k] = sk
-        # Per component (a select over the stacked array would not fuse with what follows).
-        swing = jnp.stack([jnp.where(sing, q[..., m], cols[m]) for m in range(4)], axis=-1)
-    elif swing_first:
-        swing = quat_mul(q, quat_conj(twist))
-    else:
-        swing = quat_mul(quat_conj(twist), q)
+        swing, (tw, tp, *_) = _swing_parts(q, axis, swing_first)
+        return jnp.stack(swing, axis=-1), _twist_quat(tw, tp, axis)
+    tw, tp = _twist_parts(q, axis)[:2]
+    twist = _twist_quat(tw, tp, axis)
+    swing = quat_mul(q, quat_conj(twist)) if swing_first else quat_mul(quat_conj(twist), q)
     return swing, twist
 
 
