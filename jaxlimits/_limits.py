@@ -628,6 +628,11 @@ class _SwingTwistBase(JointLimit):
         jk = ((axis + 1) % 3, (axis + 2) % 3)
         swing_first = self.order == "swing_twist"
         s, (tw, tp, *_) = _swing_parts(tuple(q[..., i] for i in range(4)), axis, swing_first)
+        # The swing's tangents stored (each read along several paths in reverse mode): expmap's
+        # cotangent of q was otherwise computed inside the (n, 4) fusion that sums q's padded
+        # component cotangents, element by element (A/B at 262144 f32: clamp+VJP 136 -> 108 ns;
+        # qvec and mrp unchanged)
+        s = tuple(_stored_tangent(x) for x in s)
         tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
         tl = self.twist.astype(dtype)
         twist = [None] * 4
