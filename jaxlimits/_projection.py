@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._quaternion import _as_float, _rsqrt, _shared
+from ._quaternion import _as_float, _rsqrt, _shared, _stored
 
 __all__ = [
     "project_ellipse",
@@ -147,6 +147,15 @@ def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
 
 
 def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
+    if n_steps < 2:
+        # XLA removes a loop of one trip and fuses the step into every consumer of t (project_ellipse
+        # with 1 step: 58 ns per point against 9 with 6, 262144 float32 points); stored, it is one pass
+        t = _solve_loop(pa, r, t0, n_steps)
+        return _stored(t, t)
+    return _solve_loop(pa, r, t0, n_steps)
+
+
+def _solve_loop(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
     if t0 is None:
         # From lo, t is the only loop state that changes: in 2D the loop carries t and 4 hoisted
         # arrays (r_i², r_i|p_i|), where the clipped form also carried lo and hi.
