@@ -295,7 +295,8 @@ def _project_quadrants(point: Array, radii22: Array) -> Array:
 
 
 def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
-    """Swing quaternion (its twist-axis component is 0) -> 2D point in the swing space."""
+    """Swing quaternion (its twist-axis component is 0; an ``(..., 4)`` array or a tuple of its
+    components) -> 2D point in the swing space."""
     w, a, b = _comp(s, 0), _comp(s, 1 + jk[0]), _comp(s, 1 + jk[1])
     if space == "qvec":
         return jnp.stack([a, b], -1)

@@ -191,6 +191,7 @@ def _expmap_ws(t2: Array) -> tuple[Array, Array]:
 
 
 def _expmap_ws_parts(t2: Array) -> tuple[Array, Array, Array]:
+    """(small, θ, t2 where small): the series mask and the double-where arguments."""
     small = t2 < math.sqrt(_eps(t2.dtype))
     return small, jnp.sqrt(jnp.where(small, 1, t2)), jnp.where(small, t2, 0)
 
@@ -199,9 +200,8 @@ def _expmap_ws_parts(t2: Array) -> tuple[Array, Array, Array]:
 def _expmap_ws_jvp(primals, tangents):
     (t2,), (dt2,) = primals, tangents
     w, s = _expmap_ws(t2)
-    small = t2 < math.sqrt(_eps(t2.dtype))
-    ds = jnp.where(small, jnp.where(small, t2, 0) * (1 / 1920) - 1 / 48,
-                   (w / 2 - s) / (2 * jnp.where(small, 1, t2)))
+    small, _, ts = _expmap_ws_parts(t2)
+    ds = jnp.where(small, ts * (1 / 1920) - 1 / 48, (w / 2 - s) / (2 * jnp.where(small, 1, t2)))
     return (w, s), (-s / 4 * dt2, ds * dt2)
 
 

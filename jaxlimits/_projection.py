@@ -148,8 +148,8 @@ def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
 
 def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
     if n_steps < 2:
-        # XLA removes a loop of one trip and fuses the step into every consumer of t (project_ellipse
-        # with 1 step: 58 ns per point against 9 with 6, 262144 float32 points); stored, it is one pass
+        # XLA removes a loop of one trip and fused the step into every consumer of t; stored, it
+        # is one pass (project_ellipse, 1 step, 262144 float32 points: 58-74 -> 3.7 ns per point)
         t = _solve_loop(pa, r, t0, n_steps)
         return _stored(t, t)
     return _solve_loop(pa, r, t0, n_steps)
