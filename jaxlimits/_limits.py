@@ -303,10 +303,9 @@ def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
     if space == "mrp":  # v / (1 + w), w >= 0: one reciprocal for both components
         k = _shared(1 / (1 + w))
     else:
-        # expmap: 2·atan2(|v|, w)/|v| · v (series near 0), from the components of the unit
-        # swing (through a (..., 4) quaternion and _expmap_scale, XLA's flop estimate of a
-        # one-rotation clamp was 706, from the components 564, VJP 1231 -> 1044; with the unit
-        # form's series and derivatives, and _expmap_ws's, 537 and 960)
+        # expmap: 2·atan2(|v|, w)/|v| · v (series near 0) from the unit swing's components, not
+        # through a (..., 4) quaternion and _expmap_scale (XLA's flop estimate of a one-rotation
+        # clamp 706 -> 537, VJP 1231 -> 960 with _expmap_scale_unit's derivatives)
         k = _expmap_scale_unit(w, a * a + b * b)
     return jnp.stack([a * k, b * k], -1)
 

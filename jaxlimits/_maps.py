@@ -87,6 +87,13 @@ def _qvec_w(n2: Array) -> Array:
 # ----------------------------------------------------------------------------- axis-angle / expmap
 
 
+def _series_parts(x2: Array) -> tuple[Array, Array, Array]:
+    """(small, sqrt(x2), x2) for the series branches of the expmap maps: small = x2 < sqrt(eps),
+    the square root taken of 1 where small and x2 replaced by 0 where not (double where)."""
+    small = x2 < math.sqrt(_eps(x2.dtype))
+    return small, jnp.sqrt(jnp.where(small, 1, x2)), jnp.where(small, x2, 0)
+
+
 def _expmap_scale(q: Array) -> Array:
     """For canonical unit q: θ/|v| with θ = 2·atan2(|v|, w), by a series for small |v|."""
     v = q[..., 1:]
@@ -95,11 +102,9 @@ def _expmap_scale(q: Array) -> Array:
 
 def _expmap_scale_wn2(w: Array, n2: Array) -> Array:
     """:func:`_expmap_scale` from w and n2 = |v|² (for callers that hold the components)."""
-    eps = _eps(n2.dtype)
-    small = n2 < math.sqrt(eps)  # |v| < eps^(1/4): three series terms reach full precision
-    n = jnp.sqrt(jnp.where(small, 1, n2))
+    small, n, x2 = _series_parts(n2)  # |v| < eps^(1/4): three series terms reach full precision
     w_safe = jnp.where(small, w, 1)
-    x = jnp.where(small, n2, 0) / (w_safe * w_safe)
+    x = x2 / (w_safe * w_safe)
     scale_small = (2 / w_safe) * (1 - x / 3 + x * x / 5)
     return jnp.where(small, scale_small, 2 * jnp.arctan2(n, w) / n)
 
@@ -114,9 +119,7 @@ def _expmap_scale_unit(w: Array, n2: Array) -> Array:
     (1/3 + 3 n2/10, ∂k/∂w = 0) near 0. The two forms are the same function on the sphere, and
     the derivatives are exact along it (the tangents of a unit quaternion's components).
     """
-    small = n2 < math.sqrt(_eps(n2.dtype))
-    n = jnp.sqrt(jnp.where(small, 1, n2))
-    x = jnp.where(small, n2, 0)
+    small, n, x = _series_parts(n2)
     return jnp.where(small, 2 + x * (1 / 3 + x * (3 / 20)), 2 * jnp.arctan2(n, w) / n)
 
 
@@ -124,9 +127,8 @@ def _expmap_scale_unit(w: Array, n2: Array) -> Array:
 def _expmap_scale_unit_jvp(primals, tangents):
     (w, n2), (dw, dn2) = primals, tangents
     k = _expmap_scale_unit(w, n2)
-    small = n2 < math.sqrt(_eps(n2.dtype))
-    dk_dn2 = jnp.where(small, 1 / 3 + jnp.where(small, n2, 0) * (3 / 10),
-                       (2 * w - k) / (2 * jnp.where(small, 1, n2)))
+    small, _, x = _series_parts(n2)
+    dk_dn2 = jnp.where(small, 1 / 3 + x * (3 / 10), (2 * w - k) / (2 * jnp.where(small, 1, n2)))
     return k, dk_dn2 * dn2 + jnp.where(small, 0, -2) * dw
 
 
@@ -184,23 +186,17 @@ def _expmap_ws(t2: Array) -> tuple[Array, Array]:
     ds/dt2 = (w/2 − s)/(2 t2) (the series' own derivative near 0), where autodiff went through
     the cosine, sine, square root and divide again.
     """
-    small, t, ts = _expmap_ws_parts(t2)
+    small, t, ts = _series_parts(t2)
     w = jnp.where(small, 1 + ts * (ts * (1 / 384) - 1 / 8), jnp.cos(t / 2))
     s = jnp.where(small, 0.5 + ts * (ts * (1 / 3840) - 1 / 48), jnp.sin(t / 2) / t)
     return w, s
-
-
-def _expmap_ws_parts(t2: Array) -> tuple[Array, Array, Array]:
-    """(small, θ, t2 where small): the series mask and the double-where arguments."""
-    small = t2 < math.sqrt(_eps(t2.dtype))
-    return small, jnp.sqrt(jnp.where(small, 1, t2)), jnp.where(small, t2, 0)
 
 
 @_expmap_ws.defjvp
 def _expmap_ws_jvp(primals, tangents):
     (t2,), (dt2,) = primals, tangents
     w, s = _expmap_ws(t2)
-    small, _, ts = _expmap_ws_parts(t2)
+    small, _, ts = _series_parts(t2)
     ds = jnp.where(small, ts * (1 / 1920) - 1 / 48, (w / 2 - s) / (2 * jnp.where(small, 1, t2)))
     return (w, s), (-s / 4 * dt2, ds * dt2)
 
