@@ -55,6 +55,7 @@ from ._quaternion import (
     _quat,
     _rsqrt,
     _shared,
+    _stacked,
     _stored,
     _sum_last,
     quat_angle,
@@ -641,12 +642,14 @@ class _SwingTwistBase(JointLimit):
         sc = _space_to_swing(u, axis, jk, self.space)
         # Component lists with structural zeros: 8 of the 16 products, and reverse mode does not
         # carry cotangents for the zeros through stacks and slices.
-        out = jnp.stack(_mul_sparse(sc, twist) if swing_first else _mul_sparse(twist, sc), axis=-1)
+        cols = _mul_sparse(sc, twist) if swing_first else _mul_sparse(twist, sc)
         if self.frame is not None:
-            out = quat_mul(f, out)
-        # Stored before clamp's canonical sign reads it (A/B at 10^6: qvec f32 84 -> 59 ns per
-        # rotation, f64 148 -> 125; mrp and expmap within noise, ±5%).
-        return _materialized(out)
+            return _materialized(quat_mul(f, jnp.stack(cols, axis=-1)))
+        # Stored before clamp's canonical sign reads it. _stacked rather than _materialized of
+        # the minor-axis stack (A/B at 262144 f32: clamp qvec 21.7 -> 19.5 ns, mrp 22.3 -> 18.6,
+        # expmap 49.2 -> 42.2; clamp+VJP qvec 34.2 -> 31.1, mrp and expmap within ±3%; outputs
+        # and gradients bit-identical). Hinge and Ellipsoid, tried the same way, got slower.
+        return _stacked(*cols)
 
 
 class SwingTwist(_SwingTwistBase):

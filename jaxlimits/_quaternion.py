@@ -133,6 +133,26 @@ def _materialized(x: Array) -> Array:
     return jnp.einsum("...k,kj->...j", x, eye, precision=jax.lax.Precision.HIGHEST)
 
 
+@jax.custom_jvp
+def _stacked(*cols: Array) -> Array:
+    """``jnp.stack(cols, -1)`` for per-rotation components ``cols (...)``, written out.
+
+    The primal is stacked along a new *leading* axis and transposed: XLA's CPU backend emits a
+    major-axis concatenate as contiguous vector loops, and the transpose fuses into the next
+    elementwise pass, where a minor-axis stack (what :func:`_materialized` then stores) is
+    emitted element by element. The tangent is :func:`_materialized` of the minor-axis stack:
+    through the transpose, reverse mode read each cotangent column as a strided transpose
+    (SwingTwist qvec clamp+VJP at 262144 float32, same A/B: 54.8 -> 131.7 ns). Exact, also for
+    NaN and inf.
+    """
+    return jnp.moveaxis(jnp.stack(cols, 0), 0, -1)
+
+
+@_stacked.defjvp
+def _stacked_jvp(primals, tangents):
+    return _stacked(*primals), _materialized(jnp.stack(tangents, -1))
+
+
 def _eps(dtype) -> float:
     return float(jnp.finfo(dtype).eps)
 
