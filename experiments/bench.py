@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -230,6 +231,28 @@ def _sync_latency_main(quick: bool) -> None:
     print(json.dumps(out))
 
 
+# glibc serves every allocation over 32 MB (its largest mmap threshold) by mmap and unmaps it
+# on free, so a call whose XLA temporaries exceed that faults every page of them in afresh
+# (the kernel zeroes each one); with mmap off they come from the heap and are reused.
+_NO_MMAP_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40)}
+
+
+def no_mmap_rows(quick: bool) -> list:
+    """The float32 rows at the largest size again, in a fresh process with glibc's mmap off
+    (``MALLOC_MMAP_MAX_=0``): what the page faults on fresh temporaries cost. Not the hulls."""
+    cmd = [sys.executable, "-m", "experiments.bench", "--no-mmap-only"] + (["--quick"] if quick else [])
+    env = dict(os.environ, **_NO_MMAP_ENV)
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _no_mmap_main(quick: bool) -> None:
+    lims = limits()
+    lims = {k: lims[k] for k in _QUICK} if quick else {k: v for k, v in lims.items() if "Hull" not in k}
+    n = 1000 if quick else 1_000_000
+    print(json.dumps([measure(name, lim, n, np.float32) for name, lim in lims.items()]))
+
+
 # ----------------------------------------------------------------------------- NumPy baseline
 
 
@@ -324,10 +347,13 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--sync-latency-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--no-mmap-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     quick = args.quick
     if args.sync_latency_only:
         return _sync_latency_main(quick)
+    if args.no_mmap_only:
+        return _no_mmap_main(quick)
     sizes = [1, 1000] if quick else [1, 100, 10_000, 1_000_000]
     lims = limits()
     if quick:
@@ -349,6 +375,8 @@ def main(argv=None):
     dispatch = {k: {"flops": v["flops"], "latency_us": v["latency_us"],
                     "latency_us_sync_dispatch": ref_sync[k]["latency_us"]} for k, v in ref.items()}
     progress("latency with synchronous dispatch")
+    no_mmap = no_mmap_rows(quick)
+    progress("float32 rows with glibc's mmap off")
     base = numpy_baseline(1000 if quick else 1_000_000)
     by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
                          [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])
@@ -372,6 +400,19 @@ def main(argv=None):
           "float64).")
     print("compile s: trace + lower + compile of jit(vmap(clamp)), 1000 rotations, after the limit's timings "
           "(median of 3); fresh: the first compile of the limit in a fresh process (with the sync latencies).")
+    print(f"\nfloat32, n = {big}: default allocator / glibc's mmap off (MALLOC_MMAP_MAX_=0, a fresh process), "
+          "ns per rotation, and XLA's temporaries per call")
+    print(f"{'limit':<30} {'floor':>6} {'clamp':>7} {'+VJP':>7} {'vjp/c':>6} | {'floor':>6} {'clamp':>7} "
+          f"{'+VJP':>7} {'vjp/c':>6} {'c/floor':>7} | {'temp MB':>7}")
+    for m in no_mmap:
+        r = next(x for x in rows if x["limit"] == m["limit"] and x["dtype"] == "float32" and x["n"] == big)
+        print(f"{r['limit']:<30} {r['floor_ns']:6.2f} {r['clamp_ns']:7.1f} {r['vjp_ns']:7.1f} "
+              f"{r['vjp_over_clamp']:6.2f} | {m['floor_ns']:6.2f} {m['clamp_ns']:7.1f} {m['vjp_ns']:7.1f} "
+              f"{m['vjp_over_clamp']:6.2f} "
+              f"{m['clamp_over_floor']:7.1f} | {r.get('temp_over_input', float('nan')) * 16 * big / 2**20:7.1f}")
+    print("glibc maps allocations over 32 MB (its largest mmap threshold) fresh on every call and unmaps them "
+          "on free: each call then faults in (and the kernel zeroes) every page of its temporaries. temp MB: "
+          "the clamp's (XLA's memory analysis).")
     print("\nsingle-rotation latency, µs (jitted, dispatch included): limit baked in (jit(lim.clamp)) / "
           "limit as a jit argument")
     print(f"{'limit':<30} {'dtype':>7} {'flops':>6} {'default':>8} {'def. arg':>8} {'sync':>8} {'sync arg':>8}")
@@ -404,7 +445,7 @@ def main(argv=None):
         print(f"  {r['joints']:>4} {r['rotations']:>9} {r['ns_per_rotation']:8.1f}")
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
-           "dispatch_reference": dispatch, "numpy": base,
+           "dispatch_reference": dispatch, "numpy": base, "float32_no_mmap": no_mmap,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
     def draw(plt):
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
