@@ -233,13 +233,15 @@ def _sync_latency_main(quick: bool) -> None:
 
 # glibc serves every allocation over 32 MB (its largest mmap threshold) by mmap and unmaps it
 # on free, so a call whose XLA temporaries exceed that faults every page of them in afresh
-# (the kernel zeroes each one); with mmap off they come from the heap and are reused.
-_NO_MMAP_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40)}
+# (the kernel zeroes each one). With mmap off and one arena they come from the main heap and are
+# reused: a worker thread's own arena grows only in 64 MB heaps, so larger temporaries (10^6
+# rotations) were still mapped afresh with mmap off alone.
+_NO_MMAP_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40), "MALLOC_ARENA_MAX": "1"}
 
 
 def no_mmap_rows(quick: bool) -> list:
-    """The float32 rows at the largest size again, in a fresh process with glibc's mmap off
-    (``MALLOC_MMAP_MAX_=0``): what the page faults on fresh temporaries cost. Not the hulls."""
+    """The float32 rows at the largest size again, in a fresh process with glibc's mmap off and
+    one arena (``_NO_MMAP_ENV``): what the page faults on fresh temporaries cost. Not the hulls."""
     cmd = [sys.executable, "-m", "experiments.bench", "--no-mmap-only"] + (["--quick"] if quick else [])
     env = dict(os.environ, **_NO_MMAP_ENV)
     res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
@@ -400,7 +402,8 @@ def main(argv=None):
           "float64).")
     print("compile s: trace + lower + compile of jit(vmap(clamp)), 1000 rotations, after the limit's timings "
           "(median of 3); fresh: the first compile of the limit in a fresh process (with the sync latencies).")
-    print(f"\nfloat32, n = {big}: default allocator / glibc's mmap off (MALLOC_MMAP_MAX_=0, a fresh process), "
+    print(f"\nfloat32, n = {big}: default allocator / glibc's mmap off (MALLOC_MMAP_MAX_=0 MALLOC_ARENA_MAX=1, "
+          "a fresh process), "
           "ns per rotation, and XLA's temporaries per call")
     print(f"{'limit':<30} {'floor':>6} {'clamp':>7} {'+VJP':>7} {'vjp/c':>6} | {'floor':>6} {'clamp':>7} "
           f"{'+VJP':>7} {'vjp/c':>6} {'c/floor':>7} | {'temp MB':>7}")
