@@ -17,6 +17,9 @@ All figures come from one run on one machine, side by side:
   alone), peak memory at 1e6 from XLA's memory analysis (arguments + outputs + temporaries), as
   a multiple of the input array's size, and the bytes read and written per rotation from XLA's
   cost analysis (a lower bound: it counts each while loop's body once), also over the floor's;
+- the float32 rows at the largest size again in a fresh process with glibc's mmap off and one
+  arena (``MALLOC_MMAP_MAX_=0 MALLOC_ARENA_MAX=1``), beside the default allocator, which maps
+  every block over 32 MB afresh per call (see README), and XLA's temporaries per call;
 - a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
   writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
   timed on the same data, and its agreement with the JAX result;
