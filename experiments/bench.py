@@ -214,8 +214,14 @@ def sync_latencies(quick: bool) -> dict:
     fresh interpreter: ``python -m experiments.bench --sync-latency-only``. The compile time is
     measured there too, first for each limit: a process that has compiled only the limits
     before it (in the main run each compile follows that limit's 10^6 timings)."""
-    cmd = [sys.executable, "-m", "experiments.bench", "--sync-latency-only"] + (["--quick"] if quick else [])
-    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return _fresh_process("--sync-latency-only", quick)
+
+
+def _fresh_process(flag: str, quick: bool, env: dict | None = None):
+    """``python -m experiments.bench FLAG [--quick]`` in a fresh interpreter (``env`` added to
+    the environment); the JSON it prints last."""
+    cmd = [sys.executable, "-m", "experiments.bench", flag] + (["--quick"] if quick else [])
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=dict(os.environ, **(env or {})))
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -245,10 +251,7 @@ _NO_MMAP_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40), "
 def no_mmap_rows(quick: bool) -> list:
     """The float32 rows at the largest size again, in a fresh process with glibc's mmap off and
     one arena (``_NO_MMAP_ENV``): what the page faults on fresh temporaries cost. Not the hulls."""
-    cmd = [sys.executable, "-m", "experiments.bench", "--no-mmap-only"] + (["--quick"] if quick else [])
-    env = dict(os.environ, **_NO_MMAP_ENV)
-    res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return _fresh_process("--no-mmap-only", quick, _NO_MMAP_ENV)
 
 
 def _no_mmap_main(quick: bool) -> None:
@@ -406,8 +409,7 @@ def main(argv=None):
     print("compile s: trace + lower + compile of jit(vmap(clamp)), 1000 rotations, after the limit's timings "
           "(median of 3); fresh: the first compile of the limit in a fresh process (with the sync latencies).")
     print(f"\nfloat32, n = {big}: default allocator / glibc's mmap off (MALLOC_MMAP_MAX_=0 MALLOC_ARENA_MAX=1, "
-          "a fresh process), "
-          "ns per rotation, and XLA's temporaries per call")
+          "a fresh process), ns per rotation, and XLA's temporaries per call")
     print(f"{'limit':<30} {'floor':>6} {'clamp':>7} {'+VJP':>7} {'vjp/c':>6} | {'floor':>6} {'clamp':>7} "
           f"{'+VJP':>7} {'vjp/c':>6} {'c/floor':>7} | {'temp MB':>7}")
     for m in no_mmap:
