@@ -55,7 +55,8 @@ from experiments.timing import best_time, best_times, progress  # noqa: E402
 D = np.deg2rad
 
 
-_QUICK = ("Hinge", "SwingTwist qvec swing_twist")
+# --quick (what the tests run): one limit, every code path of the script
+_QUICK = ("SwingTwist qvec swing_twist",)
 
 
 def limits() -> dict[str, jl.JointLimit]:

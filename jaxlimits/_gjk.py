@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._quaternion import _as_float, _computed_once, _eps, _rsqrt
+from ._quaternion import _as_float, _computed_once, _eps, _jit_when_eager, _rsqrt
 
 __all__ = [
     "ConvexShape",
@@ -709,6 +709,7 @@ def _chunked(f, x: Array):
     return jax.tree_util.tree_map(lambda a: a.reshape((nc * _CHUNK,) + a.shape[2:])[:m], out)
 
 
+@_jit_when_eager
 def project_convex(
     point: ArrayLike,
     shape: ConvexShape,

@@ -17,6 +17,8 @@ Jitting: ``jax.jit(limit.clamp)`` works (the limit is hashed by identity, its nu
 compile-time constants, so a new limit object recompiles). To reuse one compiled function
 across limits or to differentiate w.r.t. the limit, pass it as an argument:
 ``jax.jit(lambda lim, q: lim.clamp(q))(limit, q)`` or ``eqx.filter_jit``.
+Called eagerly (no tracer among the arguments), ``clamp`` / ``violation`` / ``contains`` run
+through one cached ``eqx.filter_jit`` (see ``_jit_when_eager``); traced, they are inlined.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from ._projection import _project_parts, default_steps, project_ellipsoid
 from ._quaternion import (
     _computed_once,
     _eps,
+    _jit_when_eager,
     _lead_sign,
     _materialized,
     _mul_sparse,
@@ -347,17 +350,20 @@ class JointLimit(eqx.Module):
     def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
         raise NotImplementedError
 
+    @_jit_when_eager
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical."""
         qn = _prepare(q)
         return _canonical_output(qn, self._clamp(qn))
 
+    @_jit_when_eager
     def violation(self, q: ArrayLike) -> Float[Array, "*batch"]:
         """Rotation angle (radians) between q and ``clamp(q)``; 0 inside; finite gradients."""
         qn = _prepare(q)
         v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
         return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
 
+    @_jit_when_eager
     def contains(self, q: ArrayLike, atol: float | None = None) -> Bool[Array, "*batch"]:
         """``violation(q) <= atol`` (radians, may broadcast).
 
@@ -405,6 +411,7 @@ class Hinge(JointLimit):
     def _clamp(self, q):
         return _hinge_twist(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))[0]
 
+    @_jit_when_eager
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         q = _quat(q)
         return _hinge_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))
@@ -528,6 +535,7 @@ class EulerBox(JointLimit):
     def _clamp(self, q):
         return _euler_box_parts(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)[0]
 
+    @_jit_when_eager
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         q = _quat(q)
         return _euler_box_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)
@@ -811,9 +819,39 @@ class Ellipsoid(JointLimit):
 # ----------------------------------------------------------------------------- convex hulls (GJK)
 
 
-def _hull_points(points, name: str, dim: int, bound: float) -> Array:
-    """``(n, dim)`` finite points with norm <= bound (small rounding excess is pulled back)."""
-    a = _as_array(points, name)
+# The hulls' point preprocessing runs as jitted functions: called eagerly (a limit built from
+# concrete points, the usual case), one small compile per point count and dtype instead of one
+# per primitive: a ConvexHull of 32 quaternions took 1.7 s to construct op by op, a SwingHull
+# 1.0 s. Inside a user's jit they are inlined (and differentiable in the points).
+
+
+@jax.jit
+def _canonical_qvecs(q: Array) -> Array:
+    """Unit quaternions ``(n, 4)``, any norm and sign -> their canonical quaternion vectors."""
+    return quat_canonical(quat_normalize(q))[:, 1:]
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _swing_points(q: Array, axis: int, swing_first: bool, space: str, frame: Array | None) -> Array:
+    """Quaternions ``(n, 4)`` (measured poses) -> their swings' 2D points in ``space`` (in the
+    limit frame ``F* ⊗ q`` when a frame is given)."""
+    qp = quat_canonical(quat_normalize(q))
+    if frame is not None:
+        qp = quat_canonical(quat_mul(quat_conj(frame.astype(qp.dtype)), qp))
+    s, _ = _decompose(qp, axis, swing_first)
+    return _swing_to_space(quat_canonical(s), ((axis + 1) % 3, (axis + 2) % 3), space)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _pulled_back_columns(a: Array, bound: float) -> tuple[Array, ...]:
+    """The points' columns, norms above ``bound`` (rounding excess) pulled back onto it."""
+    n2 = jnp.sum(a * a, -1, keepdims=True)
+    return _columns(jnp.where(n2 > bound**2, a * (bound * _rsqrt(jnp.where(n2 > bound**2, n2, 1))), a))
+
+
+def _hull_columns(a: Array, name: str, dim: int, bound: float) -> tuple[Array, ...]:
+    """The columns of ``(n, dim)`` finite points with norm <= bound (small rounding excess is
+    pulled back)."""
     if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] != dim:
         raise ValueError(f"{name} must have shape (n, {dim}) with n >= 1, got {a.shape}")
     v = _concrete(a)
@@ -823,8 +861,7 @@ def _hull_points(points, name: str, dim: int, bound: float) -> Array:
         n = np.linalg.norm(v, axis=-1)
         if np.any(n > bound * (1 + 1e-6)):
             raise ValueError(f"{name} must have norm <= {bound:.6g} (inside the space), got max {n.max():.6g}")
-    n2 = jnp.sum(a * a, -1, keepdims=True)
-    return jnp.where(n2 > bound**2, a * (bound * _rsqrt(jnp.where(n2 > bound**2, n2, 1))), a)
+    return _pulled_back_columns(a, float(bound))
 
 
 class ConvexHull(JointLimit):
@@ -851,8 +888,8 @@ class ConvexHull(JointLimit):
     def __init__(self, points, *, max_iters: int = 64):
         a = _as_array(points, "points")
         if a.ndim == 2 and a.shape[1] == 4:
-            a = quat_canonical(quat_normalize(a))[:, 1:]
-        self.columns = _columns(_hull_points(a, "points", 3, 1.0))
+            a = _canonical_qvecs(a)
+        self.columns = _hull_columns(a, "points", 3, 1.0)
         self.max_iters = int(max_iters)
 
     @property
@@ -914,12 +951,8 @@ class SwingHull(_SwingTwistBase):
         self.twist_axis, self.space, self.order = twist_axis.lower(), space, order
         a = _as_array(points, "points")
         if a.ndim == 2 and a.shape[1] == 4:
-            qp = quat_canonical(quat_normalize(a))
-            if self.frame is not None:
-                qp = quat_canonical(quat_mul(quat_conj(self.frame.astype(qp.dtype)), qp))
-            s, _ = _decompose(qp, axis, order == "swing_twist")
-            a = _swing_to_space(quat_canonical(s), ((axis + 1) % 3, (axis + 2) % 3), space)
-        self.columns = _columns(_hull_points(a, "points", 2, _SPACE_BOUND[space]))
+            a = _swing_points(a, axis, order == "swing_twist", space, self.frame)
+        self.columns = _hull_columns(a, "points", 2, _SPACE_BOUND[space])
         self.max_iters = int(max_iters)
 
     @property

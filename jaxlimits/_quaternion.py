@@ -7,8 +7,12 @@ assumed to be a unit quaternion; nothing here normalizes silently.
 
 from __future__ import annotations
 
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
@@ -96,6 +100,31 @@ def _stored(x: Array, like: Array) -> Array:
     VJP slower (61.7 -> 77.6 ns). With fast math (x·0 folded) it is a plain identity.
     """
     return x / (like * 0 + 1)
+
+
+def _jit_when_eager(fn):
+    """``fn`` run through one cached ``eqx.filter_jit`` when called eagerly (no tracer among its
+    arguments), and traced inline otherwise (inside a user's jit / vmap / grad nothing changes).
+
+    For the functions with loops (the limits' clamp / violation / contains, the projections):
+    called op by op, a ``lax.while_loop`` / ``scan`` / ``fori_loop`` retraces and recompiles its
+    body on every call (a ConvexHull clamp of 1000 rotations: 1.15 s per call, every call; an
+    EllipticCylinder 0.34 s), and the first call compiles each primitive on its own (SwingTwist:
+    2.8 s against 0.45 s for the whole jitted clamp). Array-likes given positionally (lists,
+    NumPy arrays, Python numbers) become arrays first, so that filter_jit traces them rather than
+    keying its cache on their values; other non-array arguments (``n_steps``, ``atol``) are static.
+    """
+    jitted = eqx.filter_jit(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+            return fn(*args, **kwargs)
+        args = tuple(jnp.asarray(a) if isinstance(a, (list, tuple, np.ndarray, float, int)) and not isinstance(a, bool)
+                     else a for a in args)
+        return jitted(*args, **kwargs)
+
+    return wrapper
 
 
 def _computed_once(x: Array) -> Array:

@@ -45,7 +45,8 @@ def test_bench_convex_quick():
 
 def test_bench_quick():
     res = bench.main(["--quick"])
-    assert {r["limit"] for r in res["rows"]} == {"Hinge", "SwingTwist qvec swing_twist"}
+    assert {r["limit"] for r in res["rows"]} == {"SwingTwist qvec swing_twist"}
+    assert len(res["rows"]) == 4 and len(res["compile_latency"]) == 2  # n = 1, 1000; float32, float64
     for r in res["rows"]:
         assert r["vjp_nan"] == 0
         assert r["clamp_ns"] > 0 and r["floor_ns"] > 0
@@ -62,7 +63,7 @@ def test_bench_quick():
         assert lr["latency_us_limit_as_argument"] > 0 and lr["latency_us_sync_dispatch_limit_as_argument"] > 0
     # the same rows, measured in a process with glibc's mmap off and in one with its huge pages
     for nm in (res["float32_no_mmap"], res["float32_hugetlb"]):
-        assert [r["limit"] for r in nm] == ["Hinge", "SwingTwist qvec swing_twist"]
+        assert [r["limit"] for r in nm] == ["SwingTwist qvec swing_twist"]
         assert all(r["n"] == 1000 and r["dtype"] == "float32" and r["vjp_nan"] == 0 and r["clamp_ns"] > 0
                    for r in nm)
     ref = res["dispatch_reference"]

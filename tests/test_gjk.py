@@ -171,37 +171,40 @@ def test_ellipsoid_shape_reproduces_project_ellipsoid(dtype):
 
 
 def test_shape_combinators():
+    # Each shape structure compiles GJK once (~2 s): shapes go in as jit arguments, and the
+    # references reuse the (40, 3) queries / 10-point Polytope compiles.
     rng = np.random.default_rng(7)
     v = rng.normal(size=(10, 3))
     m = rng.normal(size=(3, 3))
     off = rng.normal(size=3)
-    box = jl.Polytope(np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float))
-    q = rng.normal(size=(40, 3)) * 3
+    box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    q = jnp.asarray(rng.normal(size=(40, 3)) * 3)
+    f = jax.jit(lambda sh, x: jl.project_convex(x, sh))  # shapes are pytrees: jit arguments
     # affine image of a hull == hull of the mapped vertices
-    a = jl.project_convex(jnp.asarray(q), jl.AffineShape(jl.Polytope(v), m, off))
-    b = _proj(jnp.asarray(q), jnp.asarray(v @ m.T + off))  # jitted: same shapes compile once
+    a = f(jl.AffineShape(jl.Polytope(v), m, off), q)
+    b = f(jl.Polytope(v @ m.T + off), q)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
     # Minkowski sum of two hulls == hull of the pairwise sums
     w = rng.normal(size=(5, 3)) * 0.3
-    s = jl.project_convex(jnp.asarray(q), jl.Polytope(v) + jl.Polytope(w))
-    t = jl.project_convex(jnp.asarray(q), jl.Polytope((v[:, None] + w[None]).reshape(-1, 3)))
+    s = f(jl.Polytope(v) + jl.Polytope(w), q)
+    t = f(jl.Polytope((v[:, None] + w[None]).reshape(-1, 3)), q)
     np.testing.assert_allclose(np.asarray(s), np.asarray(t), atol=1e-12)
     # a rounded box (box + ball): distance = distance to the box − radius, outside
-    rb = jl.MinkowskiSum(box, jl.EllipsoidShape(jnp.full(3, 0.25)))
-    far = q[np.abs(q).max(1) > 2]
-    c = jl.project_convex(jnp.asarray(far), rb, max_iters=256)
-    cb = _proj(jnp.asarray(far), box.vertices)
-    d_rb = np.linalg.norm(far - np.asarray(c), axis=1)
-    d_box = np.linalg.norm(far - np.asarray(cb), axis=1)
+    rb = jl.MinkowskiSum(jl.Polytope(box), jl.EllipsoidShape(jnp.full(3, 0.25)))
+    far = np.abs(np.asarray(q)).max(1) > 2
+    assert far.sum() >= 10
+    c = jax.jit(lambda sh, x: jl.project_convex(x, sh, max_iters=256))(rb, q)
+    cb = f(jl.Polytope(np.concatenate([box, box[:2]])), q)  # the box, padded to 10 points
+    d_rb = np.linalg.norm(np.asarray(q - c), axis=1)[far]
+    d_box = np.linalg.norm(np.asarray(q - cb), axis=1)[far]
     np.testing.assert_allclose(d_rb, d_box - 0.25, atol=1e-6)
-    # shapes are pytrees: jit with the shape as an argument, vmap over a batch of hulls
-    f = jax.jit(lambda sh, x: jl.project_convex(x, sh))
-    np.testing.assert_allclose(np.asarray(f(jl.Polytope(v), jnp.asarray(q))),
-                               np.asarray(_proj(jnp.asarray(q), jnp.asarray(v))), atol=1e-14)
+    # the shape as a jit argument == the vertices as one (the shape built inside)
+    np.testing.assert_allclose(np.asarray(f(jl.Polytope(v), q)), np.asarray(_proj(q, jnp.asarray(v))), atol=1e-14)
+    # vmap over a batch of hulls, one query each
     vb = jnp.asarray(rng.normal(size=(4, 10, 3)))
-    out = jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv)))(vb, jnp.asarray(q[:4]))
+    out = jax.jit(jax.vmap(lambda vv, x: jl.project_convex(x, jl.Polytope(vv))))(vb, q[:4])
     for i in range(4):  # batched and unbatched code may round differently (FMA contraction)
-        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(_proj(jnp.asarray(q[i]), vb[i])), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(_proj(q, vb[i])[i]), rtol=0, atol=1e-14)
 
 
 @settings(max_examples=15, deadline=None)
@@ -213,7 +216,8 @@ def test_property_optimality(seed, dim, n, far):
     v = rng.normal(size=(n, dim))
     d = rng.normal(size=dim)
     x = v.mean(0) + d / np.linalg.norm(d) * (np.ptp(v, 0).max() + far)
-    c = np.asarray(_one(jnp.asarray(x), jnp.asarray(v)))
+    # padded to 40 points with copies of the first (the same hull): one compile per dim
+    c = np.asarray(_one(jnp.asarray(x), jnp.asarray(np.concatenate([v, np.repeat(v[:1], 40 - n, 0)]))))
     g = ((v - c) @ (x - c)).max()
     assert g <= 1e-9 * max(1.0, np.abs(x).max()) ** 2
     assert np.isfinite(c).all()
@@ -298,14 +302,15 @@ def test_swing_hull_matches_swing_twist_for_a_fine_polygon():
     poly = np.stack([np.sin(a1 / 2) * np.cos(t), np.sin(a2 / 2) * np.sin(t)], 1)
     edge = np.linalg.norm(poly[1] - poly[0]) * 2  # qvec length -> rotation angle (x2, small angles)
     q = jnp.asarray(random_quats(500, seed=9))
-    for axis in ("x", "y", "z"):
-        for order in ("swing_twist", "twist_swing"):
-            hull = jl.SwingHull((-0.4, 0.7), poly, twist_axis=axis, order=order)
-            ell = jl.SwingTwist((-0.4, 0.7), (a1, a2), twist_axis=axis, order=order)
-            ch, ce = _CLAMP(hull, q), _CLAMP(ell, q)
-            d = np.abs(np.asarray(jl.quat_angle(jl.quat_mul(jl.quat_conj(ch), ce))))
-            assert d.max() < 1.5 * edge, (axis, order, d.max(), edge)
-            assert float(_VIOL(ell, ch).max()) < 1e-9
+    # each axis once and each order (each pair compiles two limits, ~5 s; the decompositions
+    # themselves are tested per axis and order in tests/test_swing_twist.py)
+    for axis, order in (("x", "swing_twist"), ("y", "twist_swing"), ("z", "swing_twist")):
+        hull = jl.SwingHull((-0.4, 0.7), poly, twist_axis=axis, order=order)
+        ell = jl.SwingTwist((-0.4, 0.7), (a1, a2), twist_axis=axis, order=order)
+        ch, ce = _CLAMP(hull, q), _CLAMP(ell, q)
+        d = np.abs(np.asarray(jl.quat_angle(jl.quat_mul(jl.quat_conj(ch), ce))))
+        assert d.max() < 1.5 * edge, (axis, order, d.max(), edge)
+        assert float(_VIOL(ell, ch).max()) < 1e-9
 
 
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))

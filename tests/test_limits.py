@@ -97,10 +97,19 @@ def test_limit_properties(kind, seed):
     _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
 
 
-@pytest.mark.parametrize("kind, seed", [("hull", 2), ("hull", 5), ("swinghull", 5)])  # 3 points (flat) and 32
-def test_hull_limit_properties(kind, seed):
-    # GJK limits compile slowly: fixed seeds instead of hypothesis draws (one point: tests/test_gjk.py)
-    _check_properties(kind, make_limit(kind, np.random.default_rng(seed)), seed)
+def test_hull_limit_properties():
+    # GJK limits compile slowly: fixed seeds instead of hypothesis draws (one point: tests/test_gjk.py).
+    # Seed 2 gives 3 points (a flat hull), seed 5 32 points. The flat one is padded with copies of
+    # its first point (the same hull) to 32, so both share one compile per dtype and function.
+    flat, full = (make_limit("hull", np.random.default_rng(s)) for s in (2, 5))
+    assert flat.points.shape == (3, 3) and full.points.shape == (32, 3)
+    padded = jl.ConvexHull(np.concatenate([flat.points, np.repeat(flat.points[:1], 29, 0)]))
+    for lim, seed in ((padded, 2), (full, 5)):
+        _check_properties("hull", lim, seed)
+
+
+def test_swing_hull_limit_properties():
+    _check_properties("swinghull", make_limit("swinghull", np.random.default_rng(5)), 5)
 
 
 @pytest.mark.parametrize("kind", [k for k in KINDS if "hull" not in k])  # a polytope cannot hold the ball
@@ -192,22 +201,25 @@ def test_gradients_finite_on_many_rotations(kind, dtype):
     limit = make_limit(kind, np.random.default_rng(KINDS.index(kind)))
     q = np.concatenate([random_quats(20_000, seed=1), singular_quats()])
     q = jnp.asarray(q, dtype)
-    w = jnp.asarray(np.random.default_rng(2).normal(size=q.shape), dtype)
+    w = jnp.asarray(np.random.default_rng(2).normal(size=(len(q) + 1000, 4)), dtype)
 
     def loss(lim, x):
         return jnp.sum(lim.violation(x)) + jnp.sum(lim.clamp(x) * w)
 
     @jax.jit  # one compiled function: eager clamp / grad of the hulls took 4-10 s each
     def grads(lim, x):
-        # and violation at exactly zero (clamped, inside) has a finite (zero) gradient
-        c = lim.clamp(x[:1000])
-        return jax.grad(loss, argnums=(0, 1))(lim, x), jax.grad(lambda y: jnp.sum(lim.violation(y)))(c)
+        # the rotations and, as 1000 more rows, clamps of the first 1000 (inside or on the
+        # boundary: violation exactly zero must have a finite gradient). One gradient of both
+        # terms: a NaN or Inf in either term's gradient makes the sum non-finite, and a second
+        # gradient for the clamped rows cost its own compile (~2 s per test).
+        c = jax.lax.stop_gradient(lim.clamp(x[:1000]))
+        return jax.grad(loss, argnums=(0, 1))(lim, jnp.concatenate([x, c]))
 
-    (g_lim, g_q), gv = grads(limit, q)
+    g_lim, g_q = grads(limit, q)
+    assert g_q.shape == (len(q) + 1000, 4)
     assert np.all(np.isfinite(np.asarray(g_q)))
     for leaf in jax.tree_util.tree_leaves(g_lim):
         assert np.all(np.isfinite(np.asarray(leaf)))
-    assert np.all(np.isfinite(np.asarray(gv)))
 
 
 @pytest.mark.parametrize("kind", ["swing-qvec-swing_twist", "swing-expmap-twist_swing", "swing-mrp-swing_twist",
