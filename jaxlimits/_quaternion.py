@@ -111,8 +111,9 @@ def _jit_when_eager(fn):
     body on every call (a ConvexHull clamp of 1000 rotations: 1.15 s per call, every call; an
     EllipticCylinder 0.34 s), and the first call compiles each primitive on its own (SwingTwist:
     2.8 s against 0.45 s for the whole jitted clamp). Array-likes given positionally (lists,
-    NumPy arrays, Python numbers) become arrays first, so that filter_jit traces them rather than
-    keying its cache on their values; other non-array arguments (``n_steps``, ``atol``) are static.
+    NumPy arrays, Python numbers) and float keywords (``atol``) become arrays first, so that
+    filter_jit traces them rather than keying its cache on their values; the other non-array
+    arguments (``n_steps``, ``max_iters``, ``return_info``) are static.
     """
     jitted = eqx.filter_jit(fn)
 
@@ -122,6 +123,7 @@ def _jit_when_eager(fn):
             return fn(*args, **kwargs)
         args = tuple(jnp.asarray(a) if isinstance(a, (list, tuple, np.ndarray, float, int)) and not isinstance(a, bool)
                      else a for a in args)
+        kwargs = {k: jnp.asarray(v) if isinstance(v, float) else v for k, v in kwargs.items()}
         return jitted(*args, **kwargs)
 
     return wrapper

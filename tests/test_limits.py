@@ -403,3 +403,46 @@ def test_batched_limits_and_jit_spellings():
     np.testing.assert_allclose(np.asarray(eqx.filter_jit(lim.clamp)(q)), ref, atol=1e-14)
     np.testing.assert_allclose(np.asarray(jax.jit(lambda l_, x: l_.clamp(x))(lim, q)), ref, atol=1e-14)
     np.testing.assert_allclose(np.asarray(jax.jit(lim.violation)(q)), np.asarray(lim.violation(q)), atol=1e-14)
+
+
+def _compiles(f):
+    """Number of XLA compiles while running ``f()``."""
+    seen = []
+
+    def listen(event, *_, **__):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        jax.block_until_ready(f())
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return len(seen)
+
+
+def test_eager_calls_compile_once_per_kind_and_shape():
+    # Eager clamp / violation / contains / project_* go through one cached filter_jit: a second
+    # call, with another limit of the same kind and shapes (and another atol), compiles nothing
+    # (a while loop or scan called op by op recompiles its body on every call), and gives what
+    # the traced function gives.
+    rng = np.random.default_rng(31)
+    q = random_quats(50, seed=32)
+    for kind in ("cylinder", "swing-qvec-swing_twist"):  # a scan, a fori_loop (GJK's while: below)
+        a, b = (make_limit(kind, np.random.default_rng(40)), make_limit(kind, np.random.default_rng(40)))
+        b = jax.tree_util.tree_map(lambda x: x * 0.9 if eqx.is_array(x) else x, b)  # other numbers
+        assert _compiles(lambda: (a.clamp(q), a.violation(q), a.contains(q, atol=1e-2))) >= 1
+        assert _compiles(lambda: (b.clamp(q), b.violation(q), b.contains(q, atol=1e-3))) == 0, kind
+        np.testing.assert_array_equal(np.asarray(b.clamp(q)), np.asarray(_CLAMP(b, jnp.asarray(q))))
+    x = rng.normal(size=(20, 2)) * 3
+    assert _compiles(lambda: jl.project_ellipse(x, np.array([0.5, 0.2]))) >= 1
+    assert _compiles(lambda: jl.project_ellipse(x * 2, np.array([0.3, 0.4]))) == 0
+    # list and tuple input: converted, the same result
+    np.testing.assert_array_equal(np.asarray(jl.project_ellipse(x.tolist(), (0.3, 0.4))),
+                                  np.asarray(jl.project_ellipse(x, np.array([0.3, 0.4]))))
+    shape = jl.Polytope(rng.normal(size=(6, 3)))
+    assert _compiles(lambda: jl.project_convex(rng.normal(size=(9, 3)), shape)) >= 1
+    assert _compiles(lambda: jl.project_convex(rng.normal(size=(9, 3)), jl.Polytope(rng.normal(size=(6, 3))))) == 0
+    # wrong shapes still fail with the expected shape named
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        a.clamp(np.zeros((3, 3)))
