@@ -709,7 +709,7 @@ def _chunked(f, x: Array):
     return jax.tree_util.tree_map(lambda a: a.reshape((nc * _CHUNK,) + a.shape[2:])[:m], out)
 
 
-@_jit_when_eager
+@_jit_when_eager("max_iters", "return_info")
 def project_convex(
     point: ArrayLike,
     shape: ConvexShape,

@@ -18,7 +18,7 @@ compile-time constants, so a new limit object recompiles). To reuse one compiled
 across limits or to differentiate w.r.t. the limit, pass it as an argument:
 ``jax.jit(lambda lim, q: lim.clamp(q))(limit, q)`` or ``eqx.filter_jit``.
 Called eagerly (no tracer among the arguments), ``clamp`` / ``violation`` / ``contains`` run
-through one cached ``eqx.filter_jit`` (see ``_jit_when_eager``); traced, they are inlined.
+through one cached ``jax.jit`` (see ``_jit_when_eager``); traced, they are inlined.
 """
 
 from __future__ import annotations
@@ -350,20 +350,20 @@ class JointLimit(eqx.Module):
     def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
         raise NotImplementedError
 
-    @_jit_when_eager
+    @_jit_when_eager()
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical."""
         qn = _prepare(q)
         return _canonical_output(qn, self._clamp(qn))
 
-    @_jit_when_eager
+    @_jit_when_eager()
     def violation(self, q: ArrayLike) -> Float[Array, "*batch"]:
         """Rotation angle (radians) between q and ``clamp(q)``; 0 inside; finite gradients."""
         qn = _prepare(q)
         v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
         return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
 
-    @_jit_when_eager
+    @_jit_when_eager()
     def contains(self, q: ArrayLike, atol: float | None = None) -> Bool[Array, "*batch"]:
         """``violation(q) <= atol`` (radians, may broadcast).
 
@@ -411,7 +411,7 @@ class Hinge(JointLimit):
     def _clamp(self, q):
         return _hinge_twist(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))[0]
 
-    @_jit_when_eager
+    @_jit_when_eager()
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         q = _quat(q)
         return _hinge_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))
@@ -535,7 +535,7 @@ class EulerBox(JointLimit):
     def _clamp(self, q):
         return _euler_box_parts(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)[0]
 
-    @_jit_when_eager
+    @_jit_when_eager()
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
         q = _quat(q)
         return _euler_box_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)

@@ -240,7 +240,7 @@ def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None, 
     return jnp.stack(c, axis=-1), t
 
 
-@_jit_when_eager
+@_jit_when_eager("n_steps")
 def project_ellipse(
     point: ArrayLike, radii: ArrayLike, *, n_steps: int | None = None
 ) -> Float[Array, "*batch 2"]:
@@ -259,7 +259,7 @@ def project_ellipse(
     return _project(point, radii, None, n_steps, 2)[0]
 
 
-@_jit_when_eager
+@_jit_when_eager("n_steps")
 def project_ellipsoid(
     point: ArrayLike, radii: ArrayLike, *, n_steps: int | None = None
 ) -> Float[Array, "*batch 3"]:
@@ -268,7 +268,7 @@ def project_ellipsoid(
     return _project(point, radii, None, n_steps, 3)[0]
 
 
-@_jit_when_eager
+@_jit_when_eager("n_steps")
 def project_ellipse_warm(
     point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 3
 ) -> tuple[Float[Array, "*batch 2"], Float[Array, "*batch"]]:
@@ -285,7 +285,7 @@ def project_ellipse_warm(
     return _project(point, radii, jnp.asarray(t_prev), n_steps, 2)
 
 
-@_jit_when_eager
+@_jit_when_eager("n_steps")
 def project_ellipsoid_warm(
     point: ArrayLike, radii: ArrayLike, t_prev: ArrayLike, *, n_steps: int = 3
 ) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
@@ -293,7 +293,7 @@ def project_ellipsoid_warm(
     return _project(point, radii, jnp.asarray(t_prev), n_steps, 3)
 
 
-@_jit_when_eager
+@_jit_when_eager("max_steps")
 def projection_stats(
     point: ArrayLike, radii: ArrayLike, *, max_steps: int = 200
 ) -> tuple[Array, Array, Array]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -102,31 +101,39 @@ def _stored(x: Array, like: Array) -> Array:
     return x / (like * 0 + 1)
 
 
-def _jit_when_eager(fn):
-    """``fn`` run through one cached ``eqx.filter_jit`` when called eagerly (no tracer among its
-    arguments), and traced inline otherwise (inside a user's jit / vmap / grad nothing changes).
+_ARRAY_LIKE = (list, tuple, np.ndarray, float, int)
+
+
+def _jit_when_eager(*static_argnames: str):
+    """Decorator: the function run through one cached ``jax.jit`` (``static_argnames`` static)
+    when called eagerly (no tracer among its arguments), and traced inline otherwise (inside a
+    user's jit / vmap / grad nothing changes).
 
     For the functions with loops (the limits' clamp / violation / contains, the projections):
     called op by op, a ``lax.while_loop`` / ``scan`` / ``fori_loop`` retraces and recompiles its
     body on every call (a ConvexHull clamp of 1000 rotations: 1.15 s per call, every call; an
     EllipticCylinder 0.34 s), and the first call compiles each primitive on its own (SwingTwist:
     2.8 s against 0.45 s for the whole jitted clamp). Array-likes given positionally (lists,
-    NumPy arrays, Python numbers) and float keywords (``atol``) become arrays first, so that
-    filter_jit traces them rather than keying its cache on their values; the other non-array
-    arguments (``n_steps``, ``max_iters``, ``return_info``) are static.
+    NumPy arrays, Python numbers) become arrays first, so that the cache does not key on a
+    list's length; limits and shapes go in as pytrees (their numbers traced, their
+    configuration part of the cache key). ``jax.jit`` rather than ``eqx.filter_jit``: one
+    SwingTwist rotation, median per call on 2 busy cores, 45 µs against 148 (the whole eager
+    ``lim.clamp(q)``, equinox's method binding included, 182 µs).
     """
-    jitted = eqx.filter_jit(fn)
 
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
-            return fn(*args, **kwargs)
-        args = tuple(jnp.asarray(a) if isinstance(a, (list, tuple, np.ndarray, float, int)) and not isinstance(a, bool)
-                     else a for a in args)
-        kwargs = {k: jnp.asarray(v) if isinstance(v, float) else v for k, v in kwargs.items()}
-        return jitted(*args, **kwargs)
+    def deco(fn):
+        jitted = jax.jit(fn, static_argnames=static_argnames)
 
-    return wrapper
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+                return fn(*args, **kwargs)
+            args = tuple(jnp.asarray(a) if isinstance(a, _ARRAY_LIKE) and not isinstance(a, bool) else a for a in args)
+            return jitted(*args, **kwargs)
+
+        return wrapper
+
+    return deco
 
 
 def _computed_once(x: Array) -> Array:
