@@ -30,6 +30,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._quaternion import (
     _as_float,
     _eps,
+    _jit_when_eager,
     _mul_sparse,
     _quat,
     _safe_atan2,
@@ -59,6 +60,7 @@ __all__ = [
 # ----------------------------------------------------------------------------- quaternion vectors
 
 
+@_jit_when_eager()
 def quat_to_qvec(q: ArrayLike) -> Float[Array, "*batch 3"]:
     """Quaternion vector: the vector part ``(x, y, z)`` of the canonical (w >= 0) quaternion.
 
@@ -67,6 +69,7 @@ def quat_to_qvec(q: ArrayLike) -> Float[Array, "*batch 3"]:
     return quat_canonical(q)[..., 1:]
 
 
+@_jit_when_eager()
 def qvec_to_quat(v: ArrayLike) -> Float[Array, "*batch 4"]:
     """Inverse of :func:`quat_to_qvec`: ``(sqrt(1 - |v|²), v)``.
 
@@ -132,6 +135,7 @@ def _expmap_scale_unit_jvp(primals, tangents):
     return k, dk_dn2 * dn2 + jnp.where(small, 0, -2) * dw
 
 
+@_jit_when_eager()
 def quat_to_axis_angle(q: ArrayLike) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
     """Unit axis ``(..., 3)`` and angle ``(...)`` in [0, π] of the canonical quaternion.
 
@@ -149,6 +153,7 @@ def quat_to_axis_angle(q: ArrayLike) -> tuple[Float[Array, "*batch 3"], Float[Ar
     return axis, angle
 
 
+@_jit_when_eager()
 def axis_angle_to_quat(axis: ArrayLike, angle: ArrayLike) -> Float[Array, "*batch 4"]:
     """``(cos(θ/2), sin(θ/2)·axis)``; ``axis (..., 3)`` is assumed unit, ``angle (...)``."""
     axis = _vec(axis, "axis")
@@ -157,6 +162,7 @@ def axis_angle_to_quat(axis: ArrayLike, angle: ArrayLike) -> Float[Array, "*batc
     return jnp.concatenate([jnp.cos(half)[..., None], jnp.sin(half)[..., None] * axis], axis=-1)
 
 
+@_jit_when_eager()
 def quat_to_expmap(q: ArrayLike) -> Float[Array, "*batch 3"]:
     """Exponential map (rotation vector) ``θ·axis`` of the canonical quaternion, |r| in [0, π].
 
@@ -167,6 +173,7 @@ def quat_to_expmap(q: ArrayLike) -> Float[Array, "*batch 3"]:
     return scale[..., None] * q[..., 1:]
 
 
+@_jit_when_eager()
 def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
     """Quaternion ``(cos(θ/2), sin(θ/2)/θ · r)`` of the rotation vector ``r``, θ = |r|.
 
@@ -201,6 +208,7 @@ def _expmap_ws_jvp(primals, tangents):
     return (w, s), (-s / 4 * dt2, ds * dt2)
 
 
+@_jit_when_eager()
 def qvec_to_expmap(v: ArrayLike) -> Float[Array, "*batch 3"]:
     """Direct map from the unit ball to the π-ball: ``v ↦ 2·arcsin(|v|)/|v| · v``.
 
@@ -221,6 +229,7 @@ def qvec_to_expmap(v: ArrayLike) -> Float[Array, "*batch 3"]:
     return scale[..., None] * v
 
 
+@_jit_when_eager()
 def expmap_to_qvec(r: ArrayLike) -> Float[Array, "*batch 3"]:
     """Inverse of :func:`qvec_to_expmap` on the π-ball: ``r ↦ sin(|r|/2)/|r| · r``.
 
@@ -232,6 +241,7 @@ def expmap_to_qvec(r: ArrayLike) -> Float[Array, "*batch 3"]:
 # ----------------------------------------------------------------------------- MRP
 
 
+@_jit_when_eager()
 def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
     """Modified Rodrigues parameters ``v / (1 + w)`` = ``tan(θ/4)·axis`` of the canonical q.
 
@@ -241,6 +251,7 @@ def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
     return q[..., 1:] / (1 + q[..., :1])
 
 
+@_jit_when_eager()
 def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
     """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere."""
     p = _vec(p, "p")
@@ -277,6 +288,7 @@ def _wrap_pi(a: Array) -> Array:
     return jnp.where(a < -math.pi, a + 2 * math.pi, jnp.where(a > math.pi, a - 2 * math.pi, a))
 
 
+@_jit_when_eager()
 def quat_to_euler(q: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 3"]:
     """Euler angles ``(..., 3)``, in the order of ``seq``, as in SciPy's ``as_euler``.
 
@@ -375,6 +387,7 @@ def _euler_tangent(c: list, dc: list, lock0: Array, lock_pi: Array, layout) -> l
     return _euler_assemble(d_sum, d_diff, d_mid, lock0, lock_pi, layout)
 
 
+@_jit_when_eager()
 def euler_to_quat(angles: ArrayLike, seq: str = "XYZ") -> Float[Array, "*batch 4"]:
     """Quaternion of Euler ``angles (..., 3)`` (radians, in the order of ``seq``).
 

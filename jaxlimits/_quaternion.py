@@ -8,6 +8,7 @@ assumed to be a unit quaternion; nothing here normalizes silently.
 from __future__ import annotations
 
 import functools
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -101,35 +102,45 @@ def _stored(x: Array, like: Array) -> Array:
     return x / (like * 0 + 1)
 
 
-_ARRAY_LIKE = (list, tuple, np.ndarray, float, int)
-
-
 def _jit_when_eager(*static_argnames: str):
-    """Decorator: the function run through one cached ``jax.jit`` (``static_argnames`` static)
-    when called eagerly (no tracer among its arguments), and traced inline otherwise (inside a
-    user's jit / vmap / grad nothing changes).
+    """Decorator: the function run through one cached ``jax.jit`` when called eagerly (no tracer
+    among its arguments), and traced inline otherwise (inside a user's jit / vmap / grad nothing
+    changes).
 
-    For the functions with loops (the limits' clamp / violation / contains, the projections):
-    called op by op, a ``lax.while_loop`` / ``scan`` / ``fori_loop`` retraces and recompiles its
+    Called op by op, a ``lax.while_loop`` / ``scan`` / ``fori_loop`` retraces and recompiles its
     body on every call (a ConvexHull clamp of 1000 rotations: 1.15 s per call, every call; an
-    EllipticCylinder 0.34 s), and the first call compiles each primitive on its own (SwingTwist:
-    2.8 s against 0.45 s for the whole jitted clamp). Array-likes given positionally (lists,
-    NumPy arrays, Python numbers) become arrays first, so that the cache does not key on a
-    list's length; limits and shapes go in as pytrees (their numbers traced, their
-    configuration part of the cache key). ``jax.jit`` rather than ``eqx.filter_jit``: one
-    SwingTwist rotation, median per call on 2 busy cores, 45 µs against 148 (the whole eager
-    ``lim.clamp(q)``, equinox's method binding included, 182 µs).
+    EllipticCylinder 0.34 s), the first call compiles each primitive on its own (SwingTwist
+    clamp: 2.8 s against 0.45 s for the whole jitted clamp; quat_to_euler 1.2 s), and each later
+    call dispatches every primitive (quat_to_euler of 1000 rotations: 6.3 ms per call).
+
+    Arguments: ``static_argnames``, Python ``str`` / ``int`` / ``bool`` values (a sequence
+    "XYZ", an axis, ``n_steps``) and ``None`` are static; lists, tuples, NumPy arrays and Python
+    floats become arrays (traced, so the cache does not key on their values); limits and
+    shapes go in as pytrees (their numbers traced, their configuration part of the cache key).
+    ``jax.jit`` rather than ``eqx.filter_jit``: one SwingTwist rotation, median per call on 2
+    busy cores, 45 µs against 148 (the whole eager ``lim.clamp(q)``, equinox's method binding
+    included, 182 µs).
     """
 
     def deco(fn):
-        jitted = jax.jit(fn, static_argnames=static_argnames)
+        sig = inspect.signature(fn)
+        jitted = {}  # static argument names -> jax.jit of fn
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
             if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
                 return fn(*args, **kwargs)
-            args = tuple(jnp.asarray(a) if isinstance(a, _ARRAY_LIKE) and not isinstance(a, bool) else a for a in args)
-            return jitted(*args, **kwargs)
+            call = sig.bind(*args, **kwargs).arguments
+            static = []
+            for name, a in call.items():
+                if name in static_argnames or a is None or isinstance(a, (str, int)):  # bool is an int
+                    static.append(name)
+                elif isinstance(a, (list, tuple, np.ndarray, float)):
+                    call[name] = jnp.asarray(a)
+            key = tuple(static)
+            if key not in jitted:
+                jitted[key] = jax.jit(fn, static_argnames=key)
+            return jitted[key](**call)
 
         return wrapper
 
@@ -242,6 +253,7 @@ def _mul_sparse(p: list, q: list) -> list:
     return out
 
 
+@_jit_when_eager()
 def quat_mul(p: ArrayLike, q: ArrayLike) -> Float[Array, "*batch 4"]:
     """Hamilton product ``p ⊗ q`` (apply ``q`` first, then ``p``)."""
     p, q = _quat(p, "p"), _quat(q, "q")
@@ -249,12 +261,14 @@ def quat_mul(p: ArrayLike, q: ArrayLike) -> Float[Array, "*batch 4"]:
     return jnp.stack(out, axis=-1)
 
 
+@_jit_when_eager()
 def quat_conj(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion."""
     q = _quat(q)
     return q * jnp.array([1, -1, -1, -1], q.dtype)
 
 
+@_jit_when_eager()
 def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """``q / |q|``. A zero or non-finite quaternion gives NaN (never raises)."""
     q = _quat(q)
@@ -286,6 +300,7 @@ def _lead_sign(q: Array) -> Array:
     return jnp.where(lead < 0, -1, 1).astype(q.dtype)
 
 
+@_jit_when_eager()
 def quat_canonical(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """The representative with w >= 0 of the double cover {q, -q}.
 
@@ -300,6 +315,7 @@ def quat_canonical(q: ArrayLike) -> Float[Array, "*batch 4"]:
     return jnp.concatenate([jnp.abs(q[..., :1]), q[..., 1:] * s], axis=-1)
 
 
+@_jit_when_eager()
 def quat_rotate(q: ArrayLike, v: ArrayLike) -> Float[Array, "*batch 3"]:
     """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)``: ``q ⊗ (0, v) ⊗ q*``."""
     q, v = _quat(q), _vec(v)
@@ -309,6 +325,7 @@ def quat_rotate(q: ArrayLike, v: ArrayLike) -> Float[Array, "*batch 3"]:
     return v + 2 * (w * uv + jnp.cross(u, uv))
 
 
+@_jit_when_eager()
 def quat_angle(q: ArrayLike) -> Float[Array, "*batch"]:
     """Rotation angle in [0, π]: ``2·atan2(|v|, |w|)`` (same for q and -q).
 
@@ -319,12 +336,14 @@ def quat_angle(q: ArrayLike) -> Float[Array, "*batch"]:
     return 2 * _safe_atan2(_safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
 
 
+@_jit_when_eager()
 def quat_from_xyzw(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """Scalar-last ``(x, y, z, w)`` (SciPy, ROS, Eigen's storage) to scalar-first."""
     q = _quat(q)
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1)
 
 
+@_jit_when_eager()
 def quat_to_xyzw(q: ArrayLike) -> Float[Array, "*batch 4"]:
     """Scalar-first ``(w, x, y, z)`` to scalar-last ``(x, y, z, w)``."""
     q = _quat(q)

@@ -17,7 +17,18 @@ import math
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._quaternion import _as_float, _computed_once, _eps, _quat, _rsqrt, _shared, _sum_last, quat_conj, quat_mul
+from ._quaternion import (
+    _as_float,
+    _computed_once,
+    _eps,
+    _jit_when_eager,
+    _quat,
+    _rsqrt,
+    _shared,
+    _sum_last,
+    quat_conj,
+    quat_mul,
+)
 
 __all__ = ["swing_twist", "twist_swing", "clamp_angle", "clamp_half_angle"]
 
@@ -101,6 +112,7 @@ def _decompose(q: Array, axis: int | Array, swing_first: bool) -> tuple[Array, A
     return swing, twist
 
 
+@_jit_when_eager()
 def swing_twist(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
     """Decompose unit ``q (..., 4)`` as ``q = swing ⊗ twist``.
 
@@ -118,6 +130,7 @@ def swing_twist(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"],
     return _decompose(q, _axis_spec(twist_axis, q.dtype), swing_first=True)
 
 
+@_jit_when_eager()
 def twist_swing(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
     """Decompose unit ``q (..., 4)`` as ``q = twist ⊗ swing``; returns ``(twist, swing)``.
 
@@ -129,6 +142,7 @@ def twist_swing(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"],
     return twist, swing
 
 
+@_jit_when_eager()
 def clamp_angle(theta: ArrayLike, lower: ArrayLike, upper: ArrayLike) -> Float[Array, "*batch"]:
     """Clamp angles on the circle to the arc [lower, upper] (radians, broadcasting).
 
@@ -162,6 +176,7 @@ def _before(c: Array, s: Array, cb: Array, sb: Array) -> Array:
     return s * cb - c * sb < 0
 
 
+@_jit_when_eager()
 def clamp_half_angle(
     c: ArrayLike, s: ArrayLike, lower: ArrayLike, upper: ArrayLike
 ) -> tuple[Float[Array, "*batch"], Float[Array, "*batch"]]:

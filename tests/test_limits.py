@@ -422,7 +422,7 @@ def _compiles(f):
 
 
 def test_eager_calls_compile_once_per_kind_and_shape():
-    # Eager clamp / violation / contains / project_* go through one cached filter_jit: a second
+    # Eager calls of the public functions go through one cached jax.jit: a second
     # call, with another limit of the same kind and shapes (and another atol), compiles nothing
     # (a while loop or scan called op by op recompiles its body on every call), and gives what
     # the traced function gives.
@@ -443,6 +443,18 @@ def test_eager_calls_compile_once_per_kind_and_shape():
     shape = jl.Polytope(rng.normal(size=(6, 3)))
     assert _compiles(lambda: jl.project_convex(rng.normal(size=(9, 3)), shape)) >= 1
     assert _compiles(lambda: jl.project_convex(rng.normal(size=(9, 3)), jl.Polytope(rng.normal(size=(6, 3))))) == 0
+    # the maps: strings and ints static, vectors traced (another axis vector compiles nothing)
+    qj = jnp.asarray(q)
+    e = jl.quat_to_euler(q, "ZYX")
+    assert _compiles(lambda: jl.quat_to_euler(q[::-1], "ZYX")) == 0
+    np.testing.assert_array_equal(np.asarray(e), np.asarray(jax.jit(jl.quat_to_euler, static_argnums=1)(qj, "ZYX")))
+    by_name, by_index = jl.swing_twist(q, "z"), jl.swing_twist(q, 2)
+    np.testing.assert_array_equal(np.asarray(by_name[0]), np.asarray(by_index[0]))
+    by_vec = jl.swing_twist(q, (0.0, 0.0, 1.0))
+    np.testing.assert_allclose(np.asarray(by_vec[1]), np.asarray(by_name[1]), atol=1e-12)
+    assert _compiles(lambda: jl.swing_twist(q, (0.0, 0.6, 0.8))) == 0
     # wrong shapes still fail with the expected shape named
     with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
         a.clamp(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        jl.quat_to_euler(np.zeros((3, 3)), "XYZ")
