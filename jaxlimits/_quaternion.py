@@ -113,10 +113,11 @@ def _jit_when_eager(*static_argnames: str):
     clamp: 2.8 s against 0.45 s for the whole jitted clamp; quat_to_euler 1.2 s), and each later
     call dispatches every primitive (quat_to_euler of 1000 rotations: 6.3 ms per call).
 
-    Arguments: ``static_argnames``, Python ``str`` / ``int`` / ``bool`` values (a sequence
-    "XYZ", an axis, ``n_steps``) and ``None`` are static; lists, tuples, NumPy arrays and Python
-    floats become arrays (traced, so the cache does not key on their values); limits and
-    shapes go in as pytrees (their numbers traced, their configuration part of the cache key).
+    Arguments: integers given for ``static_argnames`` (an axis index, ``n_steps``,
+    ``max_iters``), ``str`` / ``bool`` values (a sequence "XYZ", an axis name) and ``None`` are
+    static (cached per value); lists, tuples, NumPy arrays and other Python numbers become
+    arrays (traced, so the cache does not key on their values); limits and shapes go in as
+    pytrees (their numbers traced, their configuration part of the cache key).
     ``jax.jit`` rather than ``eqx.filter_jit``: one SwingTwist rotation, median per call on 2
     busy cores, 45 µs against 148 (the whole eager ``lim.clamp(q)``, equinox's method binding
     included, 182 µs).
@@ -133,9 +134,10 @@ def _jit_when_eager(*static_argnames: str):
             call = sig.bind(*args, **kwargs).arguments
             static = []
             for name, a in call.items():
-                if name in static_argnames or a is None or isinstance(a, (str, int)):  # bool is an int
+                named_int = name in static_argnames and isinstance(a, (int, np.integer))
+                if a is None or isinstance(a, (str, bool)) or named_int:
                     static.append(name)
-                elif isinstance(a, (list, tuple, np.ndarray, float)):
+                elif isinstance(a, (list, tuple, np.ndarray, float, int)):
                     call[name] = jnp.asarray(a)
             key = tuple(static)
             if key not in jitted:

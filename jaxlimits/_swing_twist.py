@@ -112,7 +112,7 @@ def _decompose(q: Array, axis: int | Array, swing_first: bool) -> tuple[Array, A
     return swing, twist
 
 
-@_jit_when_eager()
+@_jit_when_eager("twist_axis")
 def swing_twist(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
     """Decompose unit ``q (..., 4)`` as ``q = swing ⊗ twist``.
 
@@ -130,7 +130,7 @@ def swing_twist(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"],
     return _decompose(q, _axis_spec(twist_axis, q.dtype), swing_first=True)
 
 
-@_jit_when_eager()
+@_jit_when_eager("twist_axis")
 def twist_swing(q: ArrayLike, twist_axis="x") -> tuple[Float[Array, "*batch 4"], Float[Array, "*batch 4"]]:
     """Decompose unit ``q (..., 4)`` as ``q = twist ⊗ swing``; returns ``(twist, swing)``.
 

@@ -453,6 +453,10 @@ def test_eager_calls_compile_once_per_kind_and_shape():
     by_vec = jl.swing_twist(q, (0.0, 0.0, 1.0))
     np.testing.assert_allclose(np.asarray(by_vec[1]), np.asarray(by_name[1]), atol=1e-12)
     assert _compiles(lambda: jl.swing_twist(q, (0.0, 0.6, 0.8))) == 0
+    # a Python int where a number is meant is traced too: another value compiles nothing
+    th = rng.uniform(-3, 3, 30)
+    jl.clamp_angle(th, -1, 1)
+    assert _compiles(lambda: jl.clamp_angle(th, -2, 2)) == 0
     # wrong shapes still fail with the expected shape named
     with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
         a.clamp(np.zeros((3, 3)))
