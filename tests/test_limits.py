@@ -422,10 +422,10 @@ def _compiles(f):
 
 
 def test_eager_calls_compile_once_per_kind_and_shape():
-    # Eager calls of the public functions go through one cached jax.jit: a second
-    # call, with another limit of the same kind and shapes (and another atol), compiles nothing
-    # (a while loop or scan called op by op recompiles its body on every call), and gives what
-    # the traced function gives.
+    # Eager calls of the public functions go through one cached jax.jit: a second call, with
+    # another limit of the same kind and shapes (and another atol), compiles nothing (a while
+    # loop or scan called op by op recompiles its body on every call), and gives what the
+    # traced function gives.
     rng = np.random.default_rng(31)
     q = random_quats(50, seed=32)
     for kind in ("cylinder", "swing-qvec-swing_twist"):  # a scan, a fori_loop (GJK's while: below)

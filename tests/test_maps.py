@@ -252,12 +252,11 @@ def test_vmap_matches_batched(shape, dtype):
            lambda x: jl.swing_twist(x)[0], lambda x: jl.twist_swing(x, "z")[1], jl.quat_canonical,
            jl.quat_angle, lambda x: jl.quat_to_axis_angle(x)[0]]
     flat = q.reshape(-1, 4)
-    eps = np.finfo(dtype).eps
     for f in fns:
         out = f(q)  # eager: one compiled function (see _jit_when_eager)
-        ref = jax.vmap(f)(flat)  # under vmap: traced inline, run op by op
-        # compiled and op-by-op code may round differently (FMA contraction): a few ulps
-        np.testing.assert_allclose(np.asarray(out).reshape(ref.shape), np.asarray(ref), rtol=4 * eps, atol=4 * eps)
+        # the vmapped reference compiled too: op by op it may round differently (FMA contraction)
+        ref = jax.jit(jax.vmap(f))(flat)
+        np.testing.assert_array_equal(np.asarray(out).reshape(ref.shape), np.asarray(ref))
         assert out.shape[: len(shape)] == shape
 
 
