@@ -31,7 +31,9 @@ Gradients (nothing is differentiated through the loop):
   point is the affine projection of p onto the active face (vertex, edge, face: the chosen
   subset), whose points are s(u_i) for the stored directions u_i. Recomputing that one subset's
   signed-volume formula with the live p and shape numbers gives the exact derivative w.r.t. the
-  point and the vertices (piecewise; at feature switches one side's).
+  point and the vertices (piecewise; at feature switches one side's). The face's points keep
+  the loop's values (a recomputed support may pick the other point of a near tie), and a
+  ``Polytope`` differentiates the very vertex the loop stored.
 - ``smooth`` shapes (ellipsoids and their sums / affine images): c = s(p − c) at the solution;
   implicitly (I + J_s) dc = J_s dp + ∂s/∂θ dθ with J_s = ∂s/∂u at u = p − c.
 - Inside (|v| at the rounding level): c = p, Jacobian I w.r.t. p, 0 w.r.t. the shape.
@@ -105,6 +107,15 @@ class ConvexShape(eqx.Module):
         ``(m,)`` (GJK's layout). Default: ``support`` vmapped."""
         s = jax.vmap(self.support, in_axes=1, out_axes=1)(jnp.stack(u))
         return tuple(s[i] for i in range(len(u)))
+
+    def _supports_at(self, u: tuple, x: tuple) -> tuple:
+        """Support points for the directions ``u`` that GJK's loop found to be ``x`` (both as d
+        component arrays ``(m,)``), as functions of the shape's numbers: what the derivative of
+        the closest point differentiates (its value is then replaced by ``x``). Default:
+        ``_supports(u)``, a recomputation, which at a near tie (two points whose scores differ by
+        less than the rounding) may pick the other point; the derivative is then that point's."""
+        del x
+        return self._supports(u)
 
     @property
     def dim(self) -> int:
@@ -205,6 +216,14 @@ class Polytope(ConvexShape):
         i = _first_argmax(_sum([c[:, None] * uj[None, :] for c, uj in zip(self.columns, u)]))
         return tuple(c[i] for c in self.columns)
 
+    def _supports_at(self, u, x):
+        # the vertex equal to x (distance exactly 0; the first of equal points): a recomputed
+        # argmax of u·x may pick another vertex at a near tie, such as the 4 of an axis-aligned
+        # box face when u is ±e_x up to rounding
+        del u
+        i = _first_argmax(-_sum([(c[:, None] - xj[None, :]) ** 2 for c, xj in zip(self.columns, x)]))
+        return tuple(c[i] for c in self.columns)
+
     def interior_point(self):
         """The mean of the vertices."""
         return jnp.stack([jnp.mean(c) for c in self.columns])
@@ -269,6 +288,9 @@ class MinkowskiSum(ConvexShape):
     def support(self, u):
         return self.a.support(u) + self.b.support(u)
 
+    def _supports(self, u):
+        return tuple(x + y for x, y in zip(self.a._supports(u), self.b._supports(u)))
+
     def interior_point(self):
         return self.a.interior_point() + self.b.interior_point()
 
@@ -303,6 +325,11 @@ class AffineShape(ConvexShape):
 
     def support(self, u):
         return self.matrix @ self.shape.support(self.matrix.T @ u) + self.offset
+
+    def _supports(self, u):
+        m, d = self.matrix, len(u)
+        s = self.shape._supports(tuple(_sum([m[j, i] * u[j] for j in range(d)]) for i in range(d)))
+        return tuple(_sum([m[i, j] * s[j] for j in range(d)]) + self.offset[i] for i in range(d))
 
     def interior_point(self):
         return self.matrix @ self.shape.interior_point() + self.offset
@@ -604,7 +631,17 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         n_pts = [w] + pts[:-1]
         n_sel, n_lam, n_v = _sub_distance([_sub(q, pv) for q in n_pts], jnp.minimum(size + 1, k))
         order = [_computed_once(_select(order_table[:, t], n_sel)) for t in range(k)]
-        progress = _dot(n_v, n_v) < vv
+        # No-progress test. Adding w lowers |v|² by at least gap²/|w − x|², which the rounding
+        # of |v|² (a few eps·|v|²) hides when the step is short (float32: a query 0.9 from a
+        # box, 1.7e-4 along an edge past its end vertex, lowers 0.75 by 3e-8); a required
+        # decrease then stopped GJK at the vertex, with a point error ~sqrt(eps)·dist and the
+        # vertex's (zero) Jacobian. While the gap says there is progress to make (not ``stop``),
+        # a |v|² within 8 eps of the old one counts as progress, unless w is already in the
+        # simplex (the state would repeat).
+        nn = _dot(n_v, n_v)
+        known = functools.reduce(jnp.logical_or, [
+            functools.reduce(jnp.logical_and, [a == b for a, b in zip(pts[i], w)]) & (i < size) for i in range(k)])
+        progress = (nn < vv) | ((nn <= vv * (1 + 8 * _eps(dtype))) & ~known)
         done = _computed_once(stop | ~progress)  # read by every slot's select: stored once
         frozen = done | ~running  # the state is kept where this step stops or the lane had stopped
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: _where(frozen, b, a), new, old)  # noqa: E731
@@ -615,8 +652,8 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
             _where(running, inside, inside_old),
         )
 
-    dirs, _, size, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
-    return dirs, size, inside, it, done, jnp.stack(v, -1)
+    dirs, pts, size, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
+    return dirs, pts, size, inside, it, done, jnp.stack(v, -1)
 
 
 def _closest(p: Array, shape: ConvexShape, max_iters: int):
@@ -624,7 +661,7 @@ def _closest(p: Array, shape: ConvexShape, max_iters: int):
     distance, support size)."""
     shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
     p_sg = jax.lax.stop_gradient(p)
-    dirs, size, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
+    dirs, pts, size, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
     c_val = p_sg + v
     if shape.smooth:
         # c = s(p − c). GJK converges only linearly on curved sets; finish with Newton steps on
@@ -650,25 +687,34 @@ def _closest(p: Array, shape: ConvexShape, max_iters: int):
         v = jax.lax.stop_gradient(c) - p_sg
     else:
         dyn, static = eqx.partition(shape, eqx.is_array)
-        c = _polytope_point(c_val, p, dyn, dirs, size, static)
+        c = _polytope_point(c_val, p, dyn, dirs, pts, size, static)
     c = _where(inside[:, None], p, c)
     dist = _where(inside, 0, jnp.sqrt(jnp.sum(v * v, -1)))
     size = _where(inside, p.shape[-1] + 1, size)
     return c, it, conv, dist, size
 
 
-def _face_point(p: Array, shape: ConvexShape, dirs: list, size: Array) -> Array:
-    """p + the closest point to 0 of the affine hull of the face ``s(dirs[:size]) − p``: GJK's
-    closest point, as a function of the live query and shape numbers."""
+def _face_point(p: Array, shape: ConvexShape, dirs: list, pts: list, size: Array) -> Array:
+    """p + the closest point to 0 of the affine hull of the face ``pts[:size] − p``: GJK's
+    closest point, as a function of the live query and shape numbers.
+
+    The face's points have the loop's values ``pts`` and the derivatives of the shape's live
+    supports at ``dirs`` (:meth:`ConvexShape._supports_at`). Recomputed supports as values put
+    another point of a near tie into the face (a rounded box, float32: one support of an edge
+    along y, at a direction whose y component was 4e-8, moved to the edge's other end, which
+    made the edge 1e-5 long): gradients NaN or wrong by O(1) for 2 in 1e5 random queries."""
     pv = _components(p)
-    y = [_sub(_support(shape, u), pv) for u in dirs]
+    y = []
+    for u, x in zip(dirs, pts):
+        s = shape._supports_at(u, x)
+        y.append(tuple(xj + (sj - jax.lax.stop_gradient(sj)) - pj for xj, sj, pj in zip(x, s, pv)))
     eps = _eps(p.dtype)
     xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
     return p + jnp.stack([_select([xm[j] for xm in xs], size - 1) for j in range(p.shape[-1])], -1)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
-def _polytope_point(c_val, p, shape_dyn, dirs, size, shape_static):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
+def _polytope_point(c_val, p, shape_dyn, dirs, pts, size, shape_static):
     """GJK's closest point ``c_val`` of a polytope, whose derivative w.r.t. the query and the
     shape's numbers is that of the active face's affine projection (:func:`_face_point`).
 
@@ -680,11 +726,11 @@ def _polytope_point(c_val, p, shape_dyn, dirs, size, shape_static):
 
 @_polytope_point.defjvp
 def _polytope_point_jvp(shape_static, primals, tangents):
-    c_val, p, shape_dyn, dirs, size = primals
-    _, dp, dshape, _, _ = tangents
+    c_val, p, shape_dyn, dirs, pts, size = primals
+    _, dp, dshape, _, _, _ = tangents
 
     def face(p_, dyn):
-        return _face_point(p_, eqx.combine(dyn, shape_static), dirs, size)
+        return _face_point(p_, eqx.combine(dyn, shape_static), dirs, pts, size)
 
     _, dc = jax.jvp(face, (p, shape_dyn), (dp, dshape))
     return c_val, dc

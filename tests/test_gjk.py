@@ -54,6 +54,10 @@ def test_matches_reference(dim, dtype):
     tol = 1e-5 if dtype == np.float32 else 1e-9
     assert d_err.max() <= tol, (d_err.max(), kinds[np.unravel_index(d_err.argmax(), d_err.shape)[0]])
     assert np.isfinite(c).all()
+    # the point itself, not only the distance (which is second order in a point's error along
+    # the boundary): float32 GJK stopping ~sqrt(eps)·dist short of an edge erred by 1.1e-4 here
+    c_err = np.linalg.norm(c - ref, axis=-1) / scale
+    assert c_err.max() <= (1e-5 if dtype == np.float32 else 1e-8), c_err.max()
     # non-degenerate hulls never reach the cap
     it = np.asarray(info.iterations)
     nondeg = np.isin(kinds, ["well", "flat", "needle", "near_coplanar"])
@@ -476,3 +480,56 @@ def test_batched_polytope_support_is_the_first_maximum():
     u = np.concatenate([np.eye(3), -np.eye(3), rng.normal(size=(20, 3))])
     batched = np.stack(box._supports(tuple(jnp.asarray(u[:, j]) for j in range(3))), -1)
     np.testing.assert_array_equal(batched, np.asarray(jax.vmap(box.support)(jnp.asarray(u))))
+
+
+def test_float32_near_ties_keep_points_and_gradients():
+    """Queries around an axis-aligned box: GJK's directions there are ±e_i up to rounding, so the
+    vertices of a face tie to rounding. The float32 closest points and VJPs match float64 (a
+    required |v|² decrease had stopped float32 GJK at a vertex ~sqrt(eps)·dist short of the edge
+    point: 67 of 10^5 VJPs off by O(1)); a rounded box's VJPs are finite (the derivative had
+    recomputed the supports, and one of a near tie moved to the other end of an edge: NaN)."""
+    rng = np.random.default_rng(0)
+    half = np.array([0.3, 0.5, 0.7])
+    box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
+    p = rng.normal(size=(20000, 3)) * 1.5
+    ct = rng.normal(size=p.shape)
+
+    def vjp(x, v, t):
+        out, pull = jax.vjp(lambda x: jl.project_convex(x, jl.Polytope(v)), x)
+        return out, pull(t)[0]
+
+    f = jax.jit(vjp)
+    c32, g32 = (np.asarray(a, np.float64) for a in f(*(jnp.asarray(a, np.float32) for a in (p, box, ct))))
+    c64, g64 = (np.asarray(a) for a in f(jnp.asarray(p), jnp.asarray(box), jnp.asarray(ct)))
+    assert np.abs(c64 - np.clip(p, -half, half)).max() <= 1e-14  # the box's closest point
+    p32, h32 = (a.astype(np.float32).astype(np.float64) for a in (p, half))
+    err32 = np.abs(c32 - np.clip(p32, -h32, h32)).max(1) / np.maximum(1, np.abs(p32).max(1))
+    assert err32.max() <= 16 * np.finfo(np.float32).eps, err32.max()
+    # the Jacobian is piecewise constant (0 / 1 per axis): no query lies within 1e-5 of a switch
+    assert np.abs(g32 - g64).max() <= 1e-5, int((np.abs(g32 - g64).max(1) > 1e-2).sum())
+
+    rounded = jl.Polytope(jnp.asarray(box, jnp.float32)) + jl.EllipsoidShape(jnp.full(3, 0.1, jnp.float32),
+                                                                              jnp.zeros(3, jnp.float32))
+    q = jnp.asarray(np.random.default_rng(0).normal(size=(100000, 3)) * 2, jnp.float32)
+    loss = lambda x, sh: jnp.sum(jl.project_convex(x, sh) ** 2)  # noqa: E731
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(q, rounded)
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+
+
+def test_polytope_supports_at_the_stored_point():
+    """The derivative's supports are the vertices GJK stored, whatever a direction's argmax picks
+    (here: directions that favour another vertex), with that vertex's derivative."""
+    rng = np.random.default_rng(1)
+    v = jnp.asarray(rng.normal(size=(6, 3)))
+    poly = jl.Polytope(v)
+    pick = np.array([4, 0, 4, 2, 5])
+    x = tuple(v[pick, j] for j in range(3))
+    u = tuple(-v[pick, j] for j in range(3))  # never the vertex's own support direction
+    got = np.stack(poly._supports_at(u, x), -1)
+    np.testing.assert_array_equal(got, np.asarray(v)[pick])
+    # the first of equal points; and its derivative w.r.t. the vertices is that row's
+    dup = jl.Polytope(jnp.concatenate([v[:2], v[:1]]))
+    np.testing.assert_array_equal(np.asarray(dup._supports_at(u[:1], (v[:1, 0], v[:1, 1], v[:1, 2]))[0]),
+                                  np.asarray(v[:1, 0]))
+    jac = jax.jacfwd(lambda vv: jnp.stack(jl.Polytope(vv)._supports_at(u, x), -1))(v)
+    np.testing.assert_array_equal(np.asarray(jac), np.einsum("ij,ab->iajb", np.eye(6)[pick], np.eye(3)))
