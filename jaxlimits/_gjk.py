@@ -593,8 +593,9 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     dirs = [u0] + [(zero,) * d] * (k - 1)
     pts = [w0] + [(zero,) * d] * (k - 1)
     lam0 = [jnp.ones((), dtype)] + [zero] * (k - 1)
-    # state: dirs, pts, size, lam, v, it, done, inside
-    init = (dirs, pts, jnp.array(1), lam0, _sub(w0, pv), jnp.array(0), jnp.array(False), jnp.array(False))
+    # state: dirs, pts, size, lam, v, it, done, inside, levelled (a step kept |v|² to rounding)
+    init = (dirs, pts, jnp.array(1), lam0, _sub(w0, pv), jnp.array(0), jnp.array(False), jnp.array(False),
+            jnp.array(False))
     # every part of the state made one per query, and dependent on the query (select(c, x, x),
     # which XLA folds to x): under a user's vmap the while-loop rule then finds the batched state
     # in one pass over the body instead of batching it again once the constants turn out to
@@ -607,7 +608,7 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         return jnp.any((~st[6]) & (st[5] < max_iters))
 
     def body(st):
-        dirs, pts, size, lam, v, it, done_old, inside_old = st
+        dirs, pts, size, lam, v, it, done_old, inside_old, levelled = st
         running = (~done_old) & (it < max_iters)
         u = tuple(-c for c in v)
         w = _support(shape, u)
@@ -636,12 +637,15 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         # box, 1.7e-4 along an edge past its end vertex, lowers 0.75 by 3e-8); a required
         # decrease then stopped GJK at the vertex, with a point error ~sqrt(eps)·dist and the
         # vertex's (zero) Jacobian. While the gap says there is progress to make (not ``stop``),
-        # a |v|² within 8 eps of the old one counts as progress, unless w is already in the
-        # simplex (the state would repeat).
+        # a |v|² within 8 eps of the old one counts as progress, once per query (far queries,
+        # |v|² ~ 6e7, went vertex -> vertex one ulp up and back down until the cap). A w already
+        # in the simplex is never progress (the classic GJK stop): a far query otherwise went
+        # edge -> vertex -> edge until the cap, each step a "decrease" in its own rounding.
         nn = _dot(n_v, n_v)
         known = functools.reduce(jnp.logical_or, [
             functools.reduce(jnp.logical_and, [a == b for a, b in zip(pts[i], w)]) & (i < size) for i in range(k)])
-        progress = (nn < vv) | ((nn <= vv * (1 + 8 * _eps(dtype))) & ~known)
+        decrease = nn < vv
+        progress = ~known & (decrease | ((nn <= vv * (1 + 8 * _eps(dtype))) & ~levelled))
         done = _computed_once(stop | ~progress)  # read by every slot's select: stored once
         frozen = done | ~running  # the state is kept where this step stops or the lane had stopped
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: _where(frozen, b, a), new, old)  # noqa: E731
@@ -649,10 +653,10 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
             keep(_permute(n_dirs, order), dirs), keep(_permute(n_pts, order), pts),
             keep(_select(size_table, n_sel), size), keep(n_lam, lam), keep(n_v, v),
             it + (running & ~stop).astype(it.dtype), _where(running, done, done_old),
-            _where(running, inside, inside_old),
+            _where(running, inside, inside_old), levelled | (~frozen & ~decrease),
         )
 
-    dirs, pts, size, _, v, it, done, inside = jax.lax.while_loop(cond, body, init)
+    dirs, pts, size, _, v, it, done, inside, _ = jax.lax.while_loop(cond, body, init)
     return dirs, pts, size, inside, it, done, jnp.stack(v, -1)
 
 

@@ -533,3 +533,17 @@ def test_polytope_supports_at_the_stored_point():
                                   np.asarray(v[:1, 0]))
     jac = jax.jacfwd(lambda vv: jnp.stack(jl.Polytope(vv)._supports_at(u, x), -1))(v)
     np.testing.assert_array_equal(np.asarray(jac), np.einsum("ij,ab->iajb", np.eye(6)[pick], np.eye(3)))
+
+
+def test_float32_far_queries_converge_without_cycling():
+    """Far queries (|v|² ~ 1e7–1e8 in float32): near-equal vertices and edges are a few ulps of
+    |v|² apart, where GJK's steps had gone round (vertex -> vertex, edge -> vertex -> edge)
+    until the cap. Every lane stops by its own test, and in few iterations."""
+    rng = np.random.default_rng(11)
+    verts = np.stack([rng.normal(size=(40, 3)) * rng.uniform(0.5, 3, 3) for _ in range(30)])
+    d = rng.normal(size=(30, 400, 3))
+    q = d / np.linalg.norm(d, axis=-1, keepdims=True) * rng.uniform(1e2, 1e4, (30, 400, 1))
+    c, info = _solve(jnp.asarray(verts, jnp.float32), jnp.asarray(q, jnp.float32))
+    assert np.asarray(info.converged).all()
+    assert int(np.asarray(info.iterations).max()) <= 16
+    assert np.isfinite(np.asarray(c)).all()
