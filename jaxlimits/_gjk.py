@@ -40,8 +40,11 @@ Gradients (nothing is differentiated through the loop):
 
 A shape mixing both (a polytope plus an ellipsoid, a rounded box) gets GJK's value (linear
 convergence on the curved parts: raise ``max_iters``) and the polytope rule, which there gives
-the derivative of the projection onto the final simplex's face: exact on flat parts, missing the
-curvature term on curved ones.
+the derivative of the projection onto the final simplex's face: exact on flat parts, not on
+curved ones, where that face (often an edge across a rounded edge) stands for the surface. A
+box plus a ball of radius 0.1, float64, 2000 queries: the Jacobian w.r.t. the point exact to
+4e-15 over the flat faces, off by a median 0.08 and at most 0.83 over the rounded edges and
+corners (over 0.1 for 31–40% of those queries).
 """
 
 from __future__ import annotations
