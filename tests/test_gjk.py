@@ -188,6 +188,17 @@ def test_shape_combinators():
     a = f(jl.AffineShape(jl.Polytope(v), m, off), q)
     b = f(jl.Polytope(v @ m.T + off), q)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
+    # and its derivative (the batched supports of AffineShape, through the face rule), w.r.t. the
+    # query and, by the chain rule through the mapped vertices, w.r.t. the matrix and offset
+    ct = jnp.asarray(rng.normal(size=q.shape))
+    vjp = jax.jit(lambda sh, x: jax.vjp(lambda s_, x_: f(s_, x_), sh, x)[1](ct))
+    ga_sh, ga_q = vjp(jl.AffineShape(jl.Polytope(v), m, off), q)
+    mapped = jax.jit(lambda mm, oo, x: jax.vjp(lambda m_, o_, x_: f(jl.Polytope(jnp.asarray(v) @ m_.T + o_), x_),
+                                               mm, oo, x)[1](ct))
+    gb_m, gb_o, gb_q = mapped(jnp.asarray(m), jnp.asarray(off), q)
+    np.testing.assert_allclose(np.asarray(ga_q), np.asarray(gb_q), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(ga_sh.matrix), np.asarray(gb_m), atol=1e-10)
+    np.testing.assert_allclose(np.asarray(ga_sh.offset), np.asarray(gb_o), atol=1e-10)
     # Minkowski sum of two hulls == hull of the pairwise sums
     w = rng.normal(size=(5, 3)) * 0.3
     s = f(jl.Polytope(v) + jl.Polytope(w), q)
