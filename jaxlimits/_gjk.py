@@ -38,13 +38,13 @@ Gradients (nothing is differentiated through the loop):
   implicitly (I + J_s) dc = J_s dp + ∂s/∂θ dθ with J_s = ∂s/∂u at u = p − c.
 - Inside (|v| at the rounding level): c = p, Jacobian I w.r.t. p, 0 w.r.t. the shape.
 
-A shape mixing both (a polytope plus an ellipsoid, a rounded box) gets GJK's value (linear
-convergence on the curved parts: raise ``max_iters``) and the polytope rule, which there gives
-the derivative of the projection onto the final simplex's face: exact on flat parts, not on
-curved ones, where that face (often an edge across a rounded edge) stands for the surface. A
-box plus a ball of radius 0.1, float64, 2000 queries: the Jacobian w.r.t. the point exact to
-4e-15 over the flat faces, off by a median 0.08 and at most 0.83 over the rounded edges and
-corners (over 0.1 for 31–40% of those queries).
+A polytope plus a smooth shape (``MinkowskiSum`` of hulls / their sums / affine images and an
+ellipsoid: a rounded box) gets GJK's value (linear convergence on the curved parts: raise
+``max_iters``) and the derivative of the projection onto the sum (:func:`_rounded_point`: the
+polytope's active face plus the smooth part's curvature; a rounded box, float64, against the
+closed form: <= 1.5e-7, where the polytope rule was off by up to 0.83 on the rounded parts).
+Other mixtures (a user shape with ``smooth=False``, a sum of two rounded shapes) get the
+polytope rule: exact on flat parts, not on curved ones.
 """
 
 from __future__ import annotations
@@ -332,6 +332,16 @@ class AffineShape(ConvexShape):
     def _supports(self, u):
         m, d = self.matrix, len(u)
         s = self.shape._supports(tuple(_sum([m[j, i] * u[j] for j in range(d)]) for i in range(d)))
+        return tuple(_sum([m[i, j] * s[j] for j in range(d)]) + self.offset[i] for i in range(d))
+
+    def _supports_at(self, u, x):
+        # the inner shape's point at M⁺(x − offset) (the pseudo-inverse: a singular M maps several
+        # inner points to x, any of which is a support)
+        m, d = self.matrix, len(u)
+        mi = jnp.linalg.pinv(jax.lax.stop_gradient(m))
+        xo = _sub(x, tuple(jax.lax.stop_gradient(self.offset)[i] for i in range(d)))
+        xi = tuple(_sum([mi[i, j] * xo[j] for j in range(d)]) for i in range(d))
+        s = self.shape._supports_at(tuple(_sum([m[j, i] * u[j] for j in range(d)]) for i in range(d)), xi)
         return tuple(_sum([m[i, j] * s[j] for j in range(d)]) + self.offset[i] for i in range(d))
 
     def interior_point(self):
@@ -694,7 +704,10 @@ def _closest(p: Array, shape: ConvexShape, max_iters: int):
         v = jax.lax.stop_gradient(c) - p_sg
     else:
         dyn, static = eqx.partition(shape, eqx.is_array)
-        c = _polytope_point(c_val, p, dyn, dirs, pts, size, static)
+        if _rounded_parts(shape) is not None:
+            c = _rounded_point(c_val, p, dyn, dirs, pts, size, static)
+        else:
+            c = _polytope_point(c_val, p, dyn, dirs, pts, size, static)
     c = _where(inside[:, None], p, c)
     dist = _where(inside, 0, jnp.sqrt(jnp.sum(v * v, -1)))
     size = _where(inside, p.shape[-1] + 1, size)
@@ -741,6 +754,94 @@ def _polytope_point_jvp(shape_static, primals, tangents):
 
     _, dc = jax.jvp(face, (p, shape_dyn), (dp, dshape))
     return c_val, dc
+
+
+def _pure_polytope(shape: ConvexShape) -> bool:
+    if isinstance(shape, Polytope):
+        return True
+    if isinstance(shape, AffineShape):
+        return _pure_polytope(shape.shape)
+    if isinstance(shape, MinkowskiSum):
+        return _pure_polytope(shape.a) and _pure_polytope(shape.b)
+    return False
+
+
+def _rounded_parts(shape: ConvexShape):
+    """(polytope, smooth) for a ``MinkowskiSum`` of a polytope (hulls, their sums and affine
+    images) and a smooth shape (a rounded hull), else None."""
+    if isinstance(shape, MinkowskiSum):
+        for a, b in ((shape.a, shape.b), (shape.b, shape.a)):
+            if _pure_polytope(a) and b.smooth:
+                return a, b
+    return None
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
+def _rounded_point(c_val, p, shape_dyn, dirs, pts, size, shape_static):
+    """GJK's closest point ``c_val`` of A + B (A a polytope, B smooth), with the derivative of
+    the projection onto A + B.
+
+    At the solution c = a + b, u = p − c: b = s_B(u), and a lies on the face F of A with normal u
+    (vertices v_0..v_j, edges E = [v_i − v_0]), a = v_0 + E μ. Linearized: db = J_B du + ∂_θ s_B,
+    da = dv̄ + E dμ (dv̄ = dv_0 + Σ μ_i (dv_i − dv_0)), du = dp − da − db, and u stays normal to
+    F: Eᵀ du = −(dv_i − dv_0)·u. So ``[[I + J_B, E], [Eᵀ, 0]] [du; dμ] = [dp − dv̄ − ∂_θ s_B;
+    −(dv_i − dv_0)·u]`` and dc = dp − du: the polytope rule where J_B = 0, the smooth one where F
+    is a vertex. F's vertices are the A-parts of the final simplex's points (the stored point
+    minus B's support at its direction, matched to A's points by :meth:`ConvexShape._supports_at`:
+    A's own supports there tie to rounding across a face); the distinct and affinely independent
+    ones, the others drop out as identity rows."""
+    return c_val
+
+
+@_rounded_point.defjvp
+def _rounded_point_jvp(shape_static, primals, tangents):
+    c_val, p, shape_dyn, dirs, pts, size = primals
+    _, dp, dshape, _, _, _ = tangents
+    m, d = p.shape
+    k = len(dirs)
+    dtype = p.dtype
+    eps = _eps(dtype)
+    u = p - c_val
+
+    def parts(dyn):
+        a_part, b_part = _rounded_parts(eqx.combine(dyn, shape_static))
+        sup_b = jax.vmap(jax.lax.stop_gradient(b_part).support)
+        verts = jnp.stack([jnp.stack(a_part._supports_at(di, _sub(xi, _components(sup_b(jnp.stack(di, -1))))), -1)
+                           for di, xi in zip(dirs, pts)], 1)  # (m, k, d)
+        return verts, jax.vmap(b_part.support)(u)
+
+    (verts, b), (dverts, db) = jax.jvp(parts, (shape_dyn,), (dshape,))
+    smooth = _rounded_parts(eqx.combine(shape_dyn, shape_static))[1]
+    jb = jax.vmap(jax.jacfwd(smooth.support))(u)  # (m, d, d), symmetric PSD, J_B u = 0
+    # the face's vertices: slot 0, then each later slot of the simplex that is a new point and
+    # not in the span of the edges before it (Gram–Schmidt on the edges, relative threshold)
+    edges = verts[:, 1:] - verts[:, :1]  # (m, k - 1, d)
+    basis, active = [], []
+    for i in range(k - 1):
+        e = edges[:, i]
+        r = e
+        for q_, on in zip(basis, active):
+            r = r - _where(on[:, None], jnp.sum(r * q_, -1, keepdims=True) * q_, 0)
+        rr, ee = jnp.sum(r * r, -1), jnp.sum(e * e, -1)
+        scale = jnp.sum(verts[:, 0] ** 2, -1) + jnp.sum(verts[:, i + 1] ** 2, -1)
+        on = (i + 1 < size) & (rr > (64 * eps) ** 2 * ee) & (ee > (64 * eps) ** 2 * scale)
+        basis.append(_where(on[:, None], r / jnp.sqrt(_where(on, rr, 1))[:, None], 0))
+        active.append(on)
+    act = jnp.stack(active, -1)  # (m, k - 1)
+    emat = _where(act[:, None, :], jnp.swapaxes(edges, 1, 2), 0)  # (m, d, k - 1)
+    # μ: a = c − b in the face's coordinates (least squares over the active edges)
+    eye_k = jnp.eye(k - 1, dtype=dtype)
+    gram = jnp.einsum("mdi,mdj->mij", emat, emat) + eye_k * (~act)[:, None, :]
+    mu = jnp.linalg.solve(gram, jnp.einsum("mdi,md->mi", emat, c_val - b - verts[:, 0])[..., None])[..., 0]
+    dedges = dverts[:, 1:] - dverts[:, :1]
+    dbar = dverts[:, 0] + jnp.einsum("mi,mid->md", _where(act, mu, 0), dedges)
+    rhs_s = _where(act, -jnp.einsum("mid,md->mi", dedges, u), 0)
+    top = jnp.concatenate([jnp.eye(d, dtype=dtype) + jb, emat], -1)
+    bottom = jnp.concatenate([jnp.swapaxes(emat, 1, 2), eye_k * (~act)[:, None, :]], -1)
+    kkt = jnp.concatenate([top, bottom], 1)  # (m, d + k - 1, d + k - 1)
+    rhs = jnp.concatenate([dp - dbar - db, rhs_s], -1)
+    du = jnp.linalg.solve(kkt, rhs[..., None])[..., 0][:, :d]
+    return c_val, dp - du
 
 
 def _chunked(f, x: Array):

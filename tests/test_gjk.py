@@ -558,3 +558,44 @@ def test_float32_far_queries_converge_without_cycling():
     assert np.asarray(info.converged).all()
     assert int(np.asarray(info.iterations).max()) <= 16
     assert np.isfinite(np.asarray(c)).all()
+
+
+def test_rounded_box_derivatives_match_the_closed_form():
+    """A box plus a ball (polytope + smooth shape): the derivative of the projection onto the
+    sum (face of the box + the ball's curvature), against the closed form clip(p) + r·n, w.r.t.
+    the query, a scale of the box's vertices and the radius, over flat faces, rounded edges and
+    corners (the polytope rule alone was off by up to 0.83 on the rounded parts); also with the
+    box as an ``AffineShape`` (rotated) and in either order."""
+    half, rad = np.array([0.3, 0.5, 0.7]), 0.1
+    box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
+    rot = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))[0]
+
+    def exact(p, s, r):
+        b = jnp.clip(rot.T @ p, -half * s, half * s)
+        d = rot.T @ p - b
+        n = jnp.linalg.norm(d)
+        return rot @ jnp.where(n > r, b + r * d / jnp.where(n > 0, n, 1), rot.T @ p)
+
+    def rounded(s, r, flip):
+        poly = jl.AffineShape(jl.Polytope(jnp.asarray(box) * s), jnp.asarray(rot), jnp.zeros(3))
+        ball = jl.EllipsoidShape(jnp.full(3, r), jnp.zeros(3))
+        return ball + poly if flip else poly + ball
+
+    p = jnp.asarray(np.random.default_rng(0).normal(size=(1500, 3)))
+    ref = jax.vmap(jax.jacfwd(exact, argnums=(0, 1, 2)), in_axes=(0, None, None))(p, 1.0, rad)
+    for flip in (False, True):
+        f = lambda x, s, r, flip=flip: jl.project_convex(x, rounded(s, r, flip), max_iters=256)  # noqa: E731
+        got = jax.jit(jax.vmap(jax.jacfwd(f, argnums=(0, 1, 2)), in_axes=(0, None, None)))(p, 1.0, rad)
+        for g, e in zip(got, ref):
+            # GJK converges only linearly on the curved parts: its value (u) limits the accuracy
+            assert np.abs(np.asarray(g) - np.asarray(e)).max() <= 1e-5
+    # every region is exercised: faces, edges, corners (number of clipped box axes)
+    clipped = (np.abs(np.asarray(p) @ rot) > half).sum(1)
+    assert all((clipped == k).sum() > 100 for k in (1, 2, 3))
+    # float32, reverse mode: finite, and within float32 GJK's accuracy on curved parts
+    p32 = p.astype(jnp.float32)
+    f32 = lambda x, r: jnp.sum(jl.project_convex(x, jl.Polytope(jnp.asarray(box @ rot.T, jnp.float32))  # noqa: E731
+                                                 + jl.EllipsoidShape(jnp.full(3, r), jnp.zeros(3, jnp.float32))))
+    g32 = jax.jit(jax.vmap(jax.grad(f32, argnums=(0, 1)), in_axes=(0, None)))(p32, jnp.float32(rad))
+    assert all(np.isfinite(np.asarray(g)).all() for g in g32)
+    np.testing.assert_allclose(np.asarray(g32[0], np.float64), np.asarray(ref[0]).sum(1), atol=1e-2)
