@@ -294,6 +294,14 @@ class MinkowskiSum(ConvexShape):
     def _supports(self, u):
         return tuple(x + y for x, y in zip(self.a._supports(u), self.b._supports(u)))
 
+    def _supports_at(self, u, x):
+        # x = a + b: each part matched with the other's recomputed support taken off (exact for
+        # a part whenever the other's recomputation is the stored one)
+        sg = jax.lax.stop_gradient
+        a = self.a._supports_at(u, _sub(x, sg(self.b._supports(u))))
+        b = self.b._supports_at(u, _sub(x, sg(a)))
+        return tuple(ai + bi for ai, bi in zip(a, b))
+
     def interior_point(self):
         return self.a.interior_point() + self.b.interior_point()
 

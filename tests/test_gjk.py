@@ -564,8 +564,8 @@ def test_rounded_box_derivatives_match_the_closed_form():
     """A box plus a ball (polytope + smooth shape): the derivative of the projection onto the
     sum (face of the box + the ball's curvature), against the closed form clip(p) + r·n, w.r.t.
     the query, a scale of the box's vertices and the radius, over flat faces, rounded edges and
-    corners (the polytope rule alone was off by up to 0.83 on the rounded parts); also with the
-    box as an ``AffineShape`` (rotated) and in either order."""
+    corners (the polytope rule alone was off by up to 0.83 on the rounded parts); the box as an
+    ``AffineShape`` (rotated) or a sum of two half boxes, in either order."""
     half, rad = np.array([0.3, 0.5, 0.7]), 0.1
     box = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
     rot = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))[0]
@@ -576,15 +576,18 @@ def test_rounded_box_derivatives_match_the_closed_form():
         n = jnp.linalg.norm(d)
         return rot @ jnp.where(n > r, b + r * d / jnp.where(n > 0, n, 1), rot.T @ p)
 
-    def rounded(s, r, flip):
+    def rounded(s, r, variant):
         poly = jl.AffineShape(jl.Polytope(jnp.asarray(box) * s), jnp.asarray(rot), jnp.zeros(3))
+        if variant == 2:  # the box as a sum of two half boxes (MinkowskiSum._supports_at)
+            halves = jl.Polytope(jnp.asarray(box @ rot.T) * (s / 2))
+            poly = halves + halves
         ball = jl.EllipsoidShape(jnp.full(3, r), jnp.zeros(3))
-        return ball + poly if flip else poly + ball
+        return ball + poly if variant == 1 else poly + ball
 
     p = jnp.asarray(np.random.default_rng(0).normal(size=(1500, 3)))
     ref = jax.vmap(jax.jacfwd(exact, argnums=(0, 1, 2)), in_axes=(0, None, None))(p, 1.0, rad)
-    for flip in (False, True):
-        f = lambda x, s, r, flip=flip: jl.project_convex(x, rounded(s, r, flip), max_iters=256)  # noqa: E731
+    for variant in (0, 1, 2):
+        f = lambda x, s, r, variant=variant: jl.project_convex(x, rounded(s, r, variant), max_iters=256)  # noqa: E731
         got = jax.jit(jax.vmap(jax.jacfwd(f, argnums=(0, 1, 2)), in_axes=(0, None, None)))(p, 1.0, rad)
         for g, e in zip(got, ref):
             # GJK converges only linearly on the curved parts: its value (u) limits the accuracy
