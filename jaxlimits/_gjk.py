@@ -337,20 +337,25 @@ class AffineShape(ConvexShape):
     def support(self, u):
         return self.matrix @ self.shape.support(self.matrix.T @ u) + self.offset
 
+    def _pulled(self, u: tuple) -> tuple:
+        """Mᵀ u for directions as d component arrays."""
+        return tuple(_sum([self.matrix[j, i] * u[j] for j in range(len(u))]) for i in range(len(u)))
+
+    def _pushed(self, s: tuple) -> tuple:
+        """M s + offset for points as d component arrays."""
+        return tuple(_sum([self.matrix[i, j] * s[j] for j in range(len(s))]) + self.offset[i] for i in range(len(s)))
+
     def _supports(self, u):
-        m, d = self.matrix, len(u)
-        s = self.shape._supports(tuple(_sum([m[j, i] * u[j] for j in range(d)]) for i in range(d)))
-        return tuple(_sum([m[i, j] * s[j] for j in range(d)]) + self.offset[i] for i in range(d))
+        return self._pushed(self.shape._supports(self._pulled(u)))
 
     def _supports_at(self, u, x):
         # the inner shape's point at M⁺(x − offset) (the pseudo-inverse: a singular M maps several
         # inner points to x, any of which is a support)
-        m, d = self.matrix, len(u)
-        mi = jnp.linalg.pinv(jax.lax.stop_gradient(m))
+        d = len(u)
+        mi = jnp.linalg.pinv(jax.lax.stop_gradient(self.matrix))
         xo = _sub(x, tuple(jax.lax.stop_gradient(self.offset)[i] for i in range(d)))
         xi = tuple(_sum([mi[i, j] * xo[j] for j in range(d)]) for i in range(d))
-        s = self.shape._supports_at(tuple(_sum([m[j, i] * u[j] for j in range(d)]) for i in range(d)), xi)
-        return tuple(_sum([m[i, j] * s[j] for j in range(d)]) + self.offset[i] for i in range(d))
+        return self._pushed(self.shape._supports_at(self._pulled(u), xi))
 
     def interior_point(self):
         return self.matrix @ self.shape.interior_point() + self.offset
@@ -813,8 +818,8 @@ def _rounded_point_jvp(shape_static, primals, tangents):
 
     def parts(dyn):
         a_part, b_part = _rounded_parts(eqx.combine(dyn, shape_static))
-        sup_b = jax.vmap(jax.lax.stop_gradient(b_part).support)
-        verts = jnp.stack([jnp.stack(a_part._supports_at(di, _sub(xi, _components(sup_b(jnp.stack(di, -1))))), -1)
+        # each stored point's A-part: the point minus B's support at its direction
+        verts = jnp.stack([jnp.stack(a_part._supports_at(di, _sub(xi, jax.lax.stop_gradient(b_part._supports(di)))), -1)
                            for di, xi in zip(dirs, pts)], 1)  # (m, k, d)
         return verts, jax.vmap(b_part.support)(u)
 
