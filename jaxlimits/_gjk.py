@@ -686,12 +686,56 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     return dirs, pts, size, inside, it, done, jnp.stack(v, -1)
 
 
+def _gjk_lanes(p: Array, shape: ConvexShape, max_iters: int):
+    """:func:`_gjk` with a vmap rule: under ``jax.vmap`` over the queries (the shape not
+    batched), the batch's lanes run as one flat GJK batch of ``axis size × m`` lanes (in
+    :func:`_chunked` pieces), as a call on the whole batch would, instead of through the
+    while loop's batching rule; a batched shape (one hull per example) takes that rule.
+
+    The batching rule re-traces the loop body as a batched jaxpr and leaves its state and
+    selects with an extra axis: ``jit(vmap(ConvexHull.clamp))`` for 1000 rotations (32-point
+    hull, float32) spent ~0.25 s of its trace in it and compiled ~15% slower than the
+    same clamp called on the (1000, 4) batch; a vmap over 10^6 rotations ran one while loop
+    over all of them, unchunked. Nothing is differentiated here (the inputs are
+    stop-gradients), so ``custom_vmap``'s lack of reverse mode does not arise."""
+    leaves, treedef = jax.tree_util.tree_flatten(eqx.filter(shape, eqx.is_array))
+    static = eqx.filter(shape, eqx.is_array, inverse=True)
+
+    def run(q, arrays):
+        sh = eqx.combine(jax.tree_util.tree_unflatten(treedef, arrays), static)
+        if q.shape[0] == 1:
+            # one query run as two copies: XLA's CPU code for the loop on (1,) arrays took ~6 µs
+            # per GJK iteration against ~3 µs on (2,) (32-point hull, synchronous dispatch)
+            return jax.tree_util.tree_map(lambda a: a[:1], _gjk(jnp.concatenate([q, q]), sh, max_iters))
+        return _gjk(q, sh, max_iters)
+
+    @jax.custom_batching.custom_vmap
+    def lanes(q, arrays):
+        return run(q, arrays)
+
+    @lanes.def_vmap
+    def _rule(axis_size, in_batched, q, arrays):
+        q_batched, arrays_batched = in_batched
+        if any(arrays_batched) or not q_batched:
+            out = jax.vmap(run, in_axes=(0 if q_batched else None, [0 if b else None for b in arrays_batched]),
+                           axis_size=axis_size)(q, arrays)
+        else:
+            # lane-major: the examples' first queries, then their second ones, ... (ConvexHull's
+            # rarely needed antipodes, which stop at once, then fill chunks of their own)
+            m = q.shape[1]
+            out = _chunked(lambda x: lanes(x, arrays), jnp.swapaxes(q, 0, 1).reshape((m * axis_size,) + q.shape[2:]))
+            out = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a.reshape((m, axis_size) + a.shape[1:]), 0, 1), out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return lanes(p, leaves)
+
+
 def _closest(p: Array, shape: ConvexShape, max_iters: int):
     """Queries ``p (m, d)``: (closest points (m, d), and per query iterations, converged,
     distance, support size)."""
     shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
     p_sg = jax.lax.stop_gradient(p)
-    dirs, pts, size, inside, it, conv, v = _gjk(p_sg, shape_sg, max_iters)
+    dirs, pts, size, inside, it, conv, v = _gjk_lanes(p_sg, shape_sg, max_iters)
     c_val = p_sg + v
     if shape.smooth:
         # c = s(p − c). GJK converges only linearly on curved sets; finish with Newton steps on
@@ -887,7 +931,9 @@ def project_convex(
     """Closest point of the convex ``shape`` to ``point (..., d)`` (d = ``shape.dim``), by GJK.
 
     Points inside are returned unchanged. Broadcasts over the point's leading axes (one shape;
-    vmap for a batch of shapes). ``max_iters`` caps the support evaluations (static); polytopes
+    vmap for a batch of shapes). Under ``jax.vmap`` over the points alone the loop runs on the
+    flattened batch, as a call on the whole batch would (in chunks, at the same cost per point),
+    not through the while loop's batching rule. ``max_iters`` caps the support evaluations (static); polytopes
     converge in finitely many (measured by ``experiments.bench_convex``), smooth shapes linearly.
     jit / vmap / grad (forward and reverse) w.r.t. the point and the shape's numbers; see the
     module docstring for the gradient rules. Non-finite input gives NaN.
@@ -905,12 +951,7 @@ def project_convex(
     batch = p.shape[:-1]
     flat = p.reshape(-1, d)
     solve = lambda x: _closest(x, shape, max_iters)  # noqa: E731
-    if flat.shape[0] == 1:
-        # one query run as two copies: XLA's CPU code for the loop on (1,) arrays took ~6 µs per
-        # GJK iteration against ~3 µs on (2,) (single query, 32-point hull, synchronous dispatch)
-        c, it, conv, dist, size = jax.tree_util.tree_map(lambda a: a[:1], solve(jnp.concatenate([flat, flat])))
-    else:
-        c, it, conv, dist, size = _chunked(solve, flat)
+    c, it, conv, dist, size = _chunked(solve, flat)
     bad = ~jnp.all(jnp.isfinite(flat), -1)
     c = _where(bad[:, None], jnp.nan, c).reshape(batch + (d,))
     if not return_info:

@@ -602,3 +602,64 @@ def test_rounded_box_derivatives_match_the_closed_form():
     g32 = jax.jit(jax.vmap(jax.grad(f32, argnums=(0, 1)), in_axes=(0, None)))(p32, jnp.float32(rad))
     assert all(np.isfinite(np.asarray(g)).all() for g in g32)
     np.testing.assert_allclose(np.asarray(g32[0], np.float64), np.asarray(ref[0]).sum(1), atol=1e-2)
+
+
+def _while_states(jaxpr) -> list:
+    """Shapes of the loop state of every while loop in a (closed) jaxpr, nested ones included."""
+    out = []
+    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
+        if eqn.primitive.name == "while":
+            out.append([tuple(v.aval.shape) for v in eqn.outvars])
+        for p in eqn.params.values():
+            if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
+                out += _while_states(p)
+    return out
+
+
+def test_vmap_over_queries_runs_one_flat_batch(monkeypatch):
+    """vmap over queries (one shape) runs GJK on the flattened lanes, like a call on the batch:
+    same values, info and gradients as the batch call, for one query per example, ConvexHull's
+    two, nested vmaps and chunks; the loop state is one axis of (examples x queries) lanes, not
+    the while loop's batching rule's extra axis. A batch of shapes still vmaps the loop."""
+    rng = np.random.default_rng(21)
+    v = jnp.asarray(rng.normal(size=(12, 3)) * 0.3)
+    x = jnp.asarray(rng.normal(size=(2, 37, 3)) * 0.6)
+    q = jnp.asarray(rng.normal(size=(2, 37, 4)))
+    hull = jl.ConvexHull(jl.qvec_to_quat(v))
+    swing = jl.SwingHull((-0.4, 0.6), jl.qvec_to_quat(v))
+
+    def proj(xx, vv):
+        return jl.project_convex(xx, jl.Polytope(vv), return_info=True)
+
+    def grads(xx, vv):
+        return jax.grad(lambda a, b: jnp.sum(jnp.cos(3 * proj(a, b)[0])), argnums=(0, 1))(xx, vv)
+
+    monkeypatch.setattr(jl._gjk, "_CHUNK", 16)  # 74 lanes: 5 chunks, the last one padded
+    whole = jax.jit(lambda x, v, q: [proj(x, v), hull.clamp(q), swing.clamp(q)])(x, v, q)
+    gx, gv = jax.jit(grads)(x, v)
+
+    @jax.jit
+    def vmapped(x, v, q):
+        return [jax.vmap(jax.vmap(lambda a: proj(a, v)))(x),  # one query per example, nested
+                jax.vmap(jax.vmap(hull.clamp))(q), jax.vmap(swing.clamp)(q),
+                jax.vmap(grads, in_axes=(0, None))(x, v)]
+
+    *got, (ex, ev) = vmapped(x, v, q)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(whole)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    # per-example gradients (the shape's gradient summed over the examples)
+    np.testing.assert_allclose(np.asarray(ex), np.asarray(gx), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(ev.sum(0)), np.asarray(gv), rtol=0, atol=1e-10)
+    # the loop runs on 2 x 37 flat lanes (ConvexHull: x 2 for the antipodes), not (37, 2) / (2, 37, 2)
+    monkeypatch.setattr(jl._gjk, "_CHUNK", 10**6)
+    states = _while_states(jax.make_jaxpr(jax.vmap(lambda a: proj(a, v)))(x[0]))
+    assert states and all(s == (37,) for s in states[0]), states
+    states = _while_states(jax.make_jaxpr(jax.vmap(jax.vmap(hull.clamp)))(q))
+    assert states and all(s == (2 * 2 * 37,) for s in states[0]), states
+    # a batch of hulls for one query (not batched): the while loop's own batching rule (a batch of
+    # hulls with a query each is in test_shape_combinators)
+    vb = jnp.asarray(rng.normal(size=(3, 12, 3)) * 0.3)
+    out = jax.jit(jax.vmap(lambda vv: proj(x[0, 0], vv)[0]))(vb)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(jl.project_convex(x[0, 0], jl.Polytope(vb[i]))),
+                                   rtol=0, atol=1e-12)
