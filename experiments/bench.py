@@ -25,6 +25,9 @@ All figures come from one run on one machine, side by side:
 - a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
   writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
   timed on the same data, and its agreement with the JAX result;
+- per limit and dtype at 1e5: ``jit(vmap(clamp))`` (one rotation per example, as solvers are
+  written) against ``jit(clamp)`` on the (n, 4) batch, and the same for clamp+VJP, with the
+  vmapped clamp's peak memory;
 - scaling: time vs batch size 1 .. 1e7 and vs the number of joints per call (a (n, J, 4) array,
   one limit per joint by broadcasting).
 
@@ -201,6 +204,38 @@ def _compile_time(lim, dtype, reps=1):
         jax.jit(jax.vmap(lim.clamp)).lower(qb).compile()
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def _peak(compiled) -> float:
+    """Arguments + outputs + temporaries of a compiled call, bytes (XLA's memory analysis)."""
+    mem = compiled.memory_analysis()
+    return float(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
+
+
+def vmap_row(name, lim, n, dtype, reps):
+    """``jit(vmap(clamp))`` (one rotation per example) against ``jit(clamp)`` on the (n, 4) batch,
+    and clamp+VJP both ways: ns per rotation (best of ``reps`` rounds, the four calls in turn),
+    the ratios, the vmapped clamp's peak memory over the input's size, and that vmap and batch
+    agree."""
+    q = _data(n, dtype)
+    ct = jnp.asarray(np.random.default_rng(1).normal(size=q.shape), dtype)
+
+    def vjp(f):
+        return lambda lim_, x, t: jax.vjp(lambda a: f(lim_, a), x)[1](t)[0]
+
+    batch = lambda lim_, x: lim_.clamp(x)  # noqa: E731
+    vmapped = lambda lim_, x: jax.vmap(lim_.clamp)(x)  # noqa: E731
+    calls = [(jax.jit(batch), (lim, q)), (jax.jit(vmapped), (lim, q)),
+             (jax.jit(vjp(batch)), (lim, q, ct)), (jax.jit(vjp(vmapped)), (lim, q, ct))]
+    outs = [np.asarray(f(*a)) for f, a in calls]
+    t_b, t_v, t_bg, t_vg = best_times(calls, reps=reps)
+    tol = 1e-4 if dtype == np.float32 else 1e-10
+    return {"limit": name, "dtype": np.dtype(dtype).name, "n": n,
+            "batch_ns": t_b / n * 1e9, "vmap_ns": t_v / n * 1e9, "vmap_over_batch": t_v / t_b,
+            "batch_vjp_ns": t_bg / n * 1e9, "vmap_vjp_ns": t_vg / n * 1e9, "vmap_vjp_over_batch": t_vg / t_bg,
+            "vmap_peak_over_input": _peak(calls[1][0].lower(lim, q).compile()) / q.nbytes,
+            "vmap_matches_batch": bool(np.abs(outs[0] - outs[1]).max() <= tol
+                                       and np.abs(outs[2] - outs[3]).max() <= tol * (1 + np.abs(outs[2]).max()))}
 
 
 def compile_and_latency(name, lim, dtype):
@@ -394,6 +429,10 @@ def main(argv=None):
     progress("latency with synchronous dispatch")
     alloc = allocator_rows(quick)
     progress("float32 rows with glibc's mmap off / with huge pages")
+    n_vmap = 1000 if quick else 100_000
+    vm = [vmap_row(name, lim, n_vmap, dt, 2 if quick else 5) for name, lim in lims.items()
+          for dt in (np.float32, np.float64)]
+    progress("vmap over rotations")
     base = numpy_baseline(1000 if quick else 1_000_000)
     by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
                          [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])
@@ -452,6 +491,15 @@ def main(argv=None):
         if r["n"] == 1:
             print(f"{r['limit']:<30} {r['dtype']:>7} {r['clamp_ns'] / 1e3:7.1f} {r['vjp_ns'] / 1e3:7.1f} "
                   f"{r['vjp_over_clamp']:6.2f} {r['clamp_flops']:6.0f} {r['vjp_flops']:6.0f}")
+    print(f"\njit(vmap(clamp)) (one rotation per example) against jit(clamp) on the (n, 4) batch, n = {n_vmap}: "
+          "ns per rotation, ratio; the same for clamp+VJP; the vmapped clamp's peak memory over the input")
+    print(f"{'limit':<30} {'dtype':>7} {'batch':>7} {'vmap':>7} {'v/b':>5} | {'+VJP b':>7} {'+VJP v':>7} "
+          f"{'v/b':>5} | {'peak/in':>7} {'same':>5}")
+    for r in vm:
+        print(f"{r['limit']:<30} {r['dtype']:>7} {r['batch_ns']:7.1f} {r['vmap_ns']:7.1f} "
+              f"{r['vmap_over_batch']:5.2f} | {r['batch_vjp_ns']:7.1f} {r['vmap_vjp_ns']:7.1f} "
+              f"{r['vmap_vjp_over_batch']:5.2f} | "
+              f"{r['vmap_peak_over_input']:7.1f} {str(r['vmap_matches_batch']):>5}")
     print(f"\nNumPy float64 SwingTwist.clamp (qvec, vectorized, 20 Newton steps), n = {base['n']}: "
           f"{base['numpy_ns']:.1f} ns/rotation; max |JAX − NumPy| "
           + ", ".join(f"{a['dtype']} {a['max_abs_diff_vs_numpy']:.1e}" for a in base["agreement"]))
@@ -464,7 +512,7 @@ def main(argv=None):
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
            "dispatch_reference": dispatch, "numpy": base, "float32_no_mmap": alloc["no_mmap"],
-           "float32_hugetlb": alloc["hugetlb"],
+           "float32_hugetlb": alloc["hugetlb"], "vmap": vm,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
     def draw(plt):
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))

@@ -68,4 +68,10 @@ def test_bench_quick():
                    for r in nm)
     ref = res["dispatch_reference"]
     assert ref["x*2"]["flops"] < 1000 < ref["sin(x@M)"]["flops"]
+    # vmap over rotations against the batch call: same values, both timed, a peak measured
+    assert [(r["limit"], r["dtype"]) for r in res["vmap"]] == [("SwingTwist qvec swing_twist", d)
+                                                                for d in ("float32", "float64")]
+    for r in res["vmap"]:
+        assert r["vmap_matches_batch"] and r["n"] == 1000 and r["vmap_peak_over_input"] > 1
+        assert min(r["batch_ns"], r["vmap_ns"], r["batch_vjp_ns"], r["vmap_vjp_ns"]) > 0
     assert all(v["latency_us"] > 0 and v["latency_us_sync_dispatch"] > 0 for v in ref.values())
