@@ -931,13 +931,13 @@ def project_convex(
 ) -> Float[Array, "*batch d"] | tuple[Float[Array, "*batch d"], GJKInfo]:
     """Closest point of the convex ``shape`` to ``point (..., d)`` (d = ``shape.dim``), by GJK.
 
-    Points inside are returned unchanged. Broadcasts over the point's leading axes (one shape;
-    vmap for a batch of shapes). Under ``jax.vmap`` over the points alone the loop runs on the
-    flattened batch, as a call on the whole batch would (in chunks, at the same cost per point),
-    not through the while loop's batching rule. ``max_iters`` caps the support evaluations
-    (static); polytopes converge in finitely many (measured by ``experiments.bench_convex``),
-    smooth shapes linearly. jit / vmap / grad (forward and reverse) w.r.t. the point and the shape's numbers; see the
-    module docstring for the gradient rules. Non-finite input gives NaN.
+    Points inside are returned unchanged. Broadcasts over the point's leading axes (one shape; vmap
+    for a batch of shapes). Under ``jax.vmap`` over the points alone the loop runs on the flattened
+    batch, as a call on the whole batch would (in chunks, at the same cost per point), not through
+    the while loop's batching rule. ``max_iters`` caps the support evaluations (static); polytopes
+    converge in finitely many (measured by ``experiments.bench_convex``), smooth shapes linearly.
+    jit / vmap / grad (forward and reverse) w.r.t. the point and the shape's numbers; see the module
+    docstring for the gradient rules. Non-finite input gives NaN.
 
     Returns the closest point ``(..., d)``, and with ``return_info=True`` also a :class:`GJKInfo`.
     """
