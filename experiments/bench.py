@@ -134,10 +134,10 @@ def measure(name, lim, n, dtype, detail=False):
         row["xla_bytes_over_floor"] = moved / _cost(floor.lower(q).compile(), "bytes accessed")
         mem = compiled.memory_analysis()
         if mem is not None:
-            peak = mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+            peak = _peak(mem)
             row["peak_bytes"] = int(peak)
-            row["peak_over_input"] = peak / (q.size * q.dtype.itemsize)
-            row["temp_over_input"] = mem.temp_size_in_bytes / (q.size * q.dtype.itemsize)
+            row["peak_over_input"] = peak / q.nbytes
+            row["temp_over_input"] = mem.temp_size_in_bytes / q.nbytes
     return row
 
 
@@ -206,9 +206,11 @@ def _compile_time(lim, dtype, reps=1):
     return float(np.median(ts))
 
 
-def _peak(compiled) -> float:
-    """Arguments + outputs + temporaries of a compiled call, bytes (XLA's memory analysis)."""
-    mem = compiled.memory_analysis()
+def _peak(mem) -> float:
+    """Arguments + outputs + temporaries of a compiled call, bytes, from its
+    ``memory_analysis()`` (NaN where the backend gives none)."""
+    if mem is None:
+        return float("nan")
     return float(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes)
 
 
@@ -233,7 +235,7 @@ def vmap_row(name, lim, n, dtype, reps):
     return {"limit": name, "dtype": np.dtype(dtype).name, "n": n,
             "batch_ns": t_b / n * 1e9, "vmap_ns": t_v / n * 1e9, "vmap_over_batch": t_v / t_b,
             "batch_vjp_ns": t_bg / n * 1e9, "vmap_vjp_ns": t_vg / n * 1e9, "vmap_vjp_over_batch": t_vg / t_bg,
-            "vmap_peak_over_input": _peak(calls[1][0].lower(lim, q).compile()) / q.nbytes,
+            "vmap_peak_over_input": _peak(calls[1][0].lower(lim, q).compile().memory_analysis()) / q.nbytes,
             "vmap_matches_batch": bool(np.abs(outs[0] - outs[1]).max() <= tol
                                        and np.abs(outs[2] - outs[3]).max() <= tol * (1 + np.abs(outs[2]).max()))}
 

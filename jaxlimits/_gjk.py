@@ -606,7 +606,9 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     Batched by hand rather than by vmap over one query: vmap's while-loop rule re-traces the
     body once per vmap level (a user's vmap over rotations made a second), so tracing a 32-point
     ``ConvexHull``'s ``jit(vmap(clamp))`` (1000 rotations, float32) took 0.43–0.48 s against
-    0.32–0.37 now, with bit-identical results and unchanged speed (A/B, 10^5 rotations)."""
+    0.32–0.37 now, with bit-identical results and unchanged speed (A/B, 10^5 rotations). (A
+    user's vmap over the queries alone no longer reaches the while-loop rule, see
+    :func:`_gjk_lanes`; a vmap over shapes still does.)"""
     d = p.shape[-1]
     k = d + 1
     dtype = p.dtype
@@ -623,9 +625,9 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
     init = (dirs, pts, jnp.array(1), lam0, _sub(w0, pv), jnp.array(0), jnp.array(False), jnp.array(False),
             jnp.array(False))
     # every part of the state made one per query, and dependent on the query (select(c, x, x),
-    # which XLA folds to x): under a user's vmap the while-loop rule then finds the batched state
-    # in one pass over the body instead of batching it again once the constants turn out to
-    # become batched after an iteration
+    # which XLA folds to x): under a user's vmap over shapes the while-loop rule then finds the
+    # batched state in one pass over the body instead of batching it again once the constants
+    # turn out to become batched after an iteration
     live = pv[0] == pv[0]
     init = jax.tree_util.tree_map(lambda x: _where(live, x, x), init)
     pmax = functools.reduce(jnp.maximum, [jnp.abs(c) for c in pv])
@@ -699,8 +701,8 @@ def _gjk_lanes(p: Array, shape: ConvexShape, max_iters: int):
     against 12x / 6x; values unchanged, compile time unchanged within noise. Nothing is
     differentiated here (the inputs are stop-gradients), so ``custom_vmap``'s lack of reverse
     mode does not arise."""
-    leaves, treedef = jax.tree_util.tree_flatten(eqx.filter(shape, eqx.is_array))
-    static = eqx.filter(shape, eqx.is_array, inverse=True)
+    dyn, static = eqx.partition(shape, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dyn)
 
     def run(q, arrays):
         sh = eqx.combine(jax.tree_util.tree_unflatten(treedef, arrays), static)
