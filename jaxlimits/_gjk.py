@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._quaternion import _as_float, _computed_once, _eps, _jit_when_eager, _rsqrt
+from ._quaternion import _as_float, _computed_once, _eps, _jit_when_eager, _materialized, _rsqrt
 
 __all__ = [
     "ConvexShape",
@@ -738,6 +738,7 @@ def _closest(p: Array, shape: ConvexShape, max_iters: int):
     distance, support size)."""
     shape_sg = jax.tree_util.tree_map(jax.lax.stop_gradient, shape)
     p_sg = jax.lax.stop_gradient(p)
+    p = _tangent_materialized(p)
     dirs, pts, size, inside, it, conv, v = _gjk_lanes(p_sg, shape_sg, max_iters)
     c_val = p_sg + v
     if shape.smooth:
@@ -772,6 +773,26 @@ def _closest(p: Array, shape: ConvexShape, max_iters: int):
     dist = _where(inside, 0, jnp.sqrt(jnp.sum(v * v, -1)))
     size = _where(inside, p.shape[-1] + 1, size)
     return c, it, conv, dist, size
+
+
+@jax.custom_jvp
+def _tangent_materialized(x: Array) -> Array:
+    """Identity whose tangent (in reverse mode: cotangent) goes through :func:`_materialized`.
+
+    For the query of the differentiable closest-point formulas: its cotangent sums the
+    contributions of every use of each coordinate (padded into the ``(m, d)`` array). Inside
+    ``_chunked``'s transposed loop XLA fused that whole sum, with the face formulas' transpose,
+    into the dynamic-update-slice that writes the chunk's result: a serial, element-by-element
+    kernel that took ~7 ms per chunk of 16384 queries (ConvexHull clamp+VJP, 10^5 rotations,
+    float32: 86 of ~250 ms). Behind the product it is a parallel loop fusion (42 ms); values
+    and gradients unchanged.
+    """
+    return x
+
+
+@_tangent_materialized.defjvp
+def _tangent_materialized_jvp(primals, tangents):
+    return primals[0], _materialized(tangents[0])
 
 
 def _face_point(p: Array, shape: ConvexShape, dirs: list, pts: list, size: Array) -> Array:

@@ -899,24 +899,43 @@ class ConvexHull(JointLimit):
 
     def _clamp(self, q):
         hull = Polytope(columns=[c.astype(q.dtype) for c in self.columns])
-        # the whole clamp chunk by chunk (the hull is one for all rotations, nothing to broadcast):
-        # the two clamps of ±v and their quaternions then never exist at full size
         filler = _stopping_query(hull, q.dtype)  # one for all chunks
-        flat = _chunked(lambda x: self._clamp_flat(x, hull, filler), q.reshape(-1, 4))
-        return flat.reshape(q.shape)
+        return _hull_clamp(q.reshape(-1, 4), hull, filler, self.max_iters).reshape(q.shape)
 
-    def _clamp_flat(self, q, hull, filler):
-        # As _closer_of_antipodes, with both queries in one GJK batch: v, and -v where w is near
-        # 0, elsewhere a point where GJK stops at once (see _stopping_query). One loop: a single
-        # rotation takes ~half the GJK iterations of two passes, one after the other; and at
-        # large batches the alt half (a GJK chunk of its own) stops at once.
-        v = q[:, 1:]
-        near0 = _near_angle_pi(q)
-        alt = jnp.where(near0[:, None], -v, filler)
-        c = project_convex(jnp.concatenate([v, alt]), hull, max_iters=self.max_iters)
-        o, o_alt = jnp.split(_vec_to_quat_onto_ball(c), 2)
-        closer = near0 & (jnp.abs(_sum_last(q * o_alt)) > jnp.abs(_sum_last(q * o)))
-        return jnp.where(closer[:, None], o_alt, o)
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _hull_clamp(q: Array, hull: Polytope, filler: Array, max_iters: int) -> Array:
+    """:class:`ConvexHull`'s clamp of canonical unit ``q (m, 4)``.
+
+    Not differentiated, the whole clamp runs chunk by chunk (``_chunked``; the hull is one for all
+    rotations, nothing to broadcast): the two clamps of ±v and their quaternions never exist at
+    full size (peak 4.7x the input at 10^6 rotations). Differentiated (the JVP rule, hence
+    reverse mode too), the clamp runs on the whole batch and only ``project_convex`` inside it
+    is chunked: linearized through the clamp's ``lax.map``, each chunk's ``project_convex`` was
+    a loop of its own inside the scan. A/B of clamp+VJP with ``_gjk._tangent_materialized``
+    in both (same process, ns per rotation, float32 / float64): 10^5 2608 / 2724 -> 2009 /
+    2431, 10^6 2389 / 2595 -> 1911 / 2484; the VJP's peak memory 50x / 49x at 10^5 either way.
+    """
+    return _chunked(lambda x: _hull_clamp_flat(x, hull, filler, max_iters), q)
+
+
+@_hull_clamp.defjvp
+def _hull_clamp_jvp(max_iters, primals, tangents):
+    return jax.jvp(lambda q, hull, filler: _hull_clamp_flat(q, hull, filler, max_iters), primals, tangents)
+
+
+def _hull_clamp_flat(q: Array, hull: Polytope, filler: Array, max_iters: int) -> Array:
+    # As _closer_of_antipodes, with both queries in one GJK batch: v, and -v where w is near
+    # 0, elsewhere a point where GJK stops at once (see _stopping_query). One loop: a single
+    # rotation takes ~half the GJK iterations of two passes, one after the other; and at
+    # large batches the alt half (a GJK chunk of its own) stops at once.
+    v = q[:, 1:]
+    near0 = _near_angle_pi(q)
+    alt = jnp.where(near0[:, None], -v, filler)
+    c = project_convex(jnp.concatenate([v, alt]), hull, max_iters=max_iters)
+    o, o_alt = jnp.split(_vec_to_quat_onto_ball(c), 2)
+    closer = near0 & (jnp.abs(_sum_last(q * o_alt)) > jnp.abs(_sum_last(q * o)))
+    return jnp.where(closer[:, None], o_alt, o)
 
 
 _SPACE_BOUND = {"qvec": 1.0, "expmap": PI, "mrp": 1.0}

@@ -350,7 +350,9 @@ def test_swing_hull_from_quaternions_keeps_measured_swings():
 
 def test_chunked_batches_match_one_piece(monkeypatch):
     """Batches larger than _CHUNK run chunk by chunk (last one padded): same values, info and
-    gradients as one vmapped piece for project_convex, same values for ConvexHull.clamp."""
+    gradients as one vmapped piece for project_convex, same values and gradients (w.r.t. the
+    rotations and the hull's points, reverse and forward mode) for ConvexHull.clamp, whose
+    derivative runs outside the clamp's loop over chunks."""
     rng = np.random.default_rng(11)
     v = jnp.asarray(rng.normal(size=(12, 3)) * 0.3)
     x = jnp.asarray(rng.normal(size=(2, 101, 3)) * 0.6)  # 202 queries: 4 chunks of 64, the last padded
@@ -361,7 +363,9 @@ def test_chunked_batches_match_one_piece(monkeypatch):
         def f(x, v, q):
             c, vjp, info = jax.vjp(lambda x, v: jl.project_convex(x, jl.Polytope(v), return_info=True), x, v,
                                    has_aux=True)
-            return c, info, vjp(jnp.cos(3 * c)), lim.clamp(q)
+            out, lim_vjp = jax.vjp(lambda q, lim: lim.clamp(q), q, lim)
+            dout = jax.jvp(lambda q, pts: jl.ConvexHull(pts).clamp(q), (q, v), (jnp.sin(q), jnp.cos(v)))[1]
+            return c, info, vjp(jnp.cos(3 * c)), out, lim_vjp(jnp.cos(3 * out)), dout
 
         return jax.jit(f)(x, v, q)
 
@@ -372,6 +376,24 @@ def test_chunked_batches_match_one_piece(monkeypatch):
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
         assert a.shape == b.shape
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    monkeypatch.setattr(jl._gjk, "_CHUNK", 64)
+    assert _while_states(jax.make_jaxpr(lim.clamp)(q))  # the clamp itself: the loop over chunks
+    _, lin = jax.linearize(lim.clamp, q)
+    # one loop in the linearization: project_convex's chunks of the 2 x 202 queries (v and the
+    # antipodes), not the clamp's chunks of 202 rotations (each with project_convex's inside)
+    assert _scan_lengths(jax.make_jaxpr(lin)(q)) == [-(-2 * 202 // 64)]
+
+
+def _scan_lengths(jaxpr) -> list:
+    """Lengths of the scans in a (closed) jaxpr, nested ones included."""
+    out = []
+    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            out.append(eqn.params["length"])
+        for p in eqn.params.values():
+            if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
+                out += _scan_lengths(p)
+    return out
 
 
 def test_polytope_from_columns_and_hull_points():
