@@ -784,8 +784,9 @@ def _tangent_materialized(x: Array) -> Array:
     ``_chunked``'s transposed loop XLA fused that whole sum, with the face formulas' transpose,
     into the dynamic-update-slice that writes the chunk's result: a serial, element-by-element
     kernel that took ~7 ms per chunk of 16384 queries (ConvexHull clamp+VJP, 10^5 rotations,
-    float32: 86 of ~250 ms). Behind the product it is a parallel loop fusion (42 ms); values
-    and gradients unchanged.
+    float32: 86 of ~250 ms). Behind the product it is a parallel loop fusion (42 ms). A/B of
+    ``project_convex``'s gradient (32-vertex polytope, 10^5 queries): 2262 -> 2029 ns per query
+    in float32, 2588 -> 2378 in float64, ellipsoid and rounded hull within ±3%; bit-identical.
     """
     return x
 
