@@ -34,6 +34,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from . import _gjk
 from ._gjk import Polytope, _chunked, _columns, _stopping_query, project_convex
 from ._maps import (
     _euler_layout,
@@ -900,12 +901,20 @@ class ConvexHull(JointLimit):
     def _clamp(self, q):
         hull = Polytope(columns=[c.astype(q.dtype) for c in self.columns])
         filler = _stopping_query(hull, q.dtype)  # one for all chunks
-        return _hull_clamp(q.reshape(-1, 4), hull, filler, self.max_iters).reshape(q.shape)
+        flat = q.reshape(-1, 4)
+        # one piece (a small batch, or one rotation per example under vmap): no chunks whose
+        # derivative could be arranged otherwise, and no custom_jvp, whose sub-trace made the
+        # clamp's trace slower (jit(vmap(clamp)) of 1000 rotations, fresh process: 0.43 -> 0.60 s
+        # of a 1.9 s compile; jit(clamp) of 10^5 rotations, which needs it: 0.31 -> 0.42 s, while
+        # its clamp+VJP compiles in 3.85 s instead of 4.31)
+        clamp = _hull_clamp if flat.shape[0] > _gjk._CHUNK else _hull_clamp_flat
+        return clamp(flat, hull, filler, self.max_iters).reshape(q.shape)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _hull_clamp(q: Array, hull: Polytope, filler: Array, max_iters: int) -> Array:
-    """:class:`ConvexHull`'s clamp of canonical unit ``q (m, 4)``.
+    """:class:`ConvexHull`'s clamp of canonical unit ``q (m, 4)``, m > ``_CHUNK`` (smaller batches
+    call :func:`_hull_clamp_flat` directly).
 
     Not differentiated, the whole clamp runs chunk by chunk (``_chunked``; the hull is one for all
     rotations, nothing to broadcast): the two clamps of ±v and their quaternions never exist at
