@@ -945,6 +945,28 @@ def _chunked(f, x: Array):
     return jax.tree_util.tree_map(lambda a: a.reshape((nc * _CHUNK,) + a.shape[2:])[:m], out)
 
 
+def _chunked_whole_derivative(f, x: Array, *args):
+    """``f(x, *args)`` for a batch ``x (m, d)``: not differentiated, run :func:`_chunked` (so f's
+    temporaries never exist at full size); differentiated (the JVP rule, hence reverse mode too),
+    f on the whole batch, so that its derivative is not linearized through the loop over chunks
+    (where chunked work inside f, such as :func:`project_convex`'s, became a loop per chunk).
+    A batch of one chunk calls f directly: a ``custom_jvp``'s sub-trace costs trace time
+    (ConvexHull ``jit(vmap(clamp))`` of 1000 rotations, fresh process: 0.43 -> 0.60 s)."""
+    if x.shape[0] <= _CHUNK:
+        return f(x, *args)
+    return _chunked_jvp(f, x, *args)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _chunked_jvp(f, x, *args):
+    return _chunked(lambda x_: f(x_, *args), x)
+
+
+@_chunked_jvp.defjvp
+def _chunked_jvp_rule(f, primals, tangents):
+    return jax.jvp(f, primals, tangents)
+
+
 @_jit_when_eager("max_iters", "return_info")
 def project_convex(
     point: ArrayLike,

@@ -34,8 +34,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from . import _gjk
-from ._gjk import Polytope, _chunked, _columns, _stopping_query, project_convex
+from ._gjk import Polytope, _chunked_whole_derivative, _columns, _stopping_query, project_convex
 from ._maps import (
     _euler_layout,
     _euler_parts,
@@ -901,36 +900,18 @@ class ConvexHull(JointLimit):
     def _clamp(self, q):
         hull = Polytope(columns=[c.astype(q.dtype) for c in self.columns])
         filler = _stopping_query(hull, q.dtype)  # one for all chunks
-        flat = q.reshape(-1, 4)
-        # one piece (a small batch, or one rotation per example under vmap): no chunks whose
-        # derivative could be arranged otherwise, and no custom_jvp, whose sub-trace made the
-        # clamp's trace slower (jit(vmap(clamp)) of 1000 rotations, fresh process: 0.43 -> 0.60 s
-        # of a 1.9 s compile; jit(clamp) of 10^5 rotations, which needs it: 0.31 -> 0.42 s, while
-        # its clamp+VJP compiles in 3.85 s instead of 4.31)
-        clamp = _hull_clamp if flat.shape[0] > _gjk._CHUNK else _hull_clamp_flat
-        return clamp(flat, hull, filler, self.max_iters).reshape(q.shape)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _hull_clamp(q: Array, hull: Polytope, filler: Array, max_iters: int) -> Array:
-    """:class:`ConvexHull`'s clamp of canonical unit ``q (m, 4)``, m > ``_CHUNK`` (smaller batches
-    call :func:`_hull_clamp_flat` directly).
-
-    Not differentiated, the whole clamp runs chunk by chunk (``_chunked``; the hull is one for all
-    rotations, nothing to broadcast): the two clamps of ±v and their quaternions never exist at
-    full size (peak 4.7x the input at 10^6 rotations). Differentiated (the JVP rule, hence
-    reverse mode too), the clamp runs on the whole batch and only ``project_convex`` inside it
-    is chunked: linearized through the clamp's ``lax.map``, each chunk's ``project_convex`` was
-    a loop of its own inside the scan. A/B of clamp+VJP with ``_gjk._tangent_materialized``
-    in both (same process, ns per rotation, float32 / float64): 10^5 2608 / 2724 -> 2009 /
-    2431, 10^6 2389 / 2595 -> 1911 / 2484; the VJP's peak memory 50x / 49x at 10^5 either way.
-    """
-    return _chunked(lambda x: _hull_clamp_flat(x, hull, filler, max_iters), q)
-
-
-@_hull_clamp.defjvp
-def _hull_clamp_jvp(max_iters, primals, tangents):
-    return jax.jvp(lambda q, hull, filler: _hull_clamp_flat(q, hull, filler, max_iters), primals, tangents)
+        # the whole clamp chunk by chunk (the hull is one for all rotations, nothing to
+        # broadcast): the two clamps of ±v and their quaternions never exist at full size (peak
+        # 4.7x the input at 10^6 rotations). Differentiated, the clamp on the whole batch, with
+        # only project_convex chunked inside it: linearized through the clamp's lax.map, each
+        # chunk's project_convex had been a loop of its own inside the scan. A/B of clamp+VJP,
+        # _gjk._tangent_materialized in both (same process, ns per rotation, float32 / float64):
+        # 10^5 2608 / 2724 -> 2009 / 2431, 10^6 2389 / 2595 -> 1911 / 2484; the VJP's peak 50x /
+        # 49x at 10^5 either way. jit(clamp) of 10^5 rotations traces in 0.42 s instead of 0.31,
+        # and its clamp+VJP compiles in 3.85 s instead of 4.31.
+        flat = _chunked_whole_derivative(functools.partial(_hull_clamp_flat, max_iters=self.max_iters),
+                                         q.reshape(-1, 4), hull, filler)
+        return flat.reshape(q.shape)
 
 
 def _hull_clamp_flat(q: Array, hull: Polytope, filler: Array, max_iters: int) -> Array:

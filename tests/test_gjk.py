@@ -384,16 +384,18 @@ def test_chunked_batches_match_one_piece(monkeypatch):
     assert _scan_lengths(jax.make_jaxpr(lin)(q)) == [-(-2 * 202 // 64)]
 
 
-def _scan_lengths(jaxpr) -> list:
-    """Lengths of the scans in a (closed) jaxpr, nested ones included."""
-    out = []
+def _eqns(jaxpr):
+    """Every equation of a (closed) jaxpr, those of nested jaxprs included."""
     for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
-        if eqn.primitive.name == "scan":
-            out.append(eqn.params["length"])
+        yield eqn
         for p in eqn.params.values():
             if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
-                out += _scan_lengths(p)
-    return out
+                yield from _eqns(p)
+
+
+def _scan_lengths(jaxpr) -> list:
+    """Lengths of the scans in a (closed) jaxpr, nested ones included."""
+    return [e.params["length"] for e in _eqns(jaxpr) if e.primitive.name == "scan"]
 
 
 def test_polytope_from_columns_and_hull_points():
@@ -628,14 +630,7 @@ def test_rounded_box_derivatives_match_the_closed_form():
 
 def _while_states(jaxpr) -> list:
     """Shapes of the loop state of every while loop in a (closed) jaxpr, nested ones included."""
-    out = []
-    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
-        if eqn.primitive.name == "while":
-            out.append([tuple(v.aval.shape) for v in eqn.outvars])
-        for p in eqn.params.values():
-            if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
-                out += _while_states(p)
-    return out
+    return [[tuple(v.aval.shape) for v in e.outvars] for e in _eqns(jaxpr) if e.primitive.name == "while"]
 
 
 def test_vmap_over_queries_runs_one_flat_batch(monkeypatch):
