@@ -14,8 +14,12 @@ All figures come from one run on one machine, side by side:
   ``jax_cpu_enable_async_dispatch=False``, measured in a subprocess, and XLA's flop estimate,
   which decides whether PJRT's CPU client runs the call inline; three reference calls, under
   and over that estimate's limit and the latter with a while loop, give the dispatch cost
-  alone), peak memory at 1e6 from XLA's memory analysis (arguments + outputs + temporaries), as
-  a multiple of the input array's size, and the bytes read and written per rotation from XLA's
+  alone); the synchronous latencies and compile times again in a fresh process whose XLA_FLAGS
+  raise XLA's small-loop threshold (``SMALL_LOOP_OPTION``: a while loop that touches less runs
+  as one compiled function, not kernel by kernel), where each baked-in call is also timed
+  against the same call compiled without that hoisting, in alternating rounds; peak memory at
+  1e6 from XLA's memory analysis (arguments + outputs + temporaries), as a multiple of the
+  input array's size, and the bytes read and written per rotation from XLA's
   cost analysis (a lower bound: it counts each while loop's body once), also over the floor's;
 - the float32 rows at the largest size again, in a fresh process with glibc's mmap off and one
   arena (``MALLOC_MMAP_MAX_=0 MALLOC_ARENA_MAX=1``) and in one with huge pages on glibc's
@@ -257,6 +261,58 @@ def sync_latencies(quick: bool) -> dict:
     return _fresh_process("--sync-latency-only", quick)
 
 
+# XLA's CPU compiler runs a while loop whose estimated bytes accessed (body and condition, once)
+# are under this threshold as one compiled function (a "small call") instead of kernel by kernel
+# through its runtime; the default is about 1 KB (a loop on 96 float32 values is hoisted, one on
+# 128 is not), under which a 32-point hull's GJK loop for one rotation does not fall (float32:
+# SwingHull about 4.8 KB, ConvexHull about 10.7 KB). 64 KB takes in the one-rotation loops and
+# leaves batches of hulls' queries (10^2 and more) to the runtime's threads. XLA reads the
+# option from XLA_FLAGS once per process, and it cannot be passed per jit (a map-valued field).
+SMALL_LOOP_BYTES = 65536
+SMALL_LOOP_OPTION = f"xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
+_NO_HOISTING = {"xla_disable_hlo_passes": "small-while-loop-hoisting"}  # the pass that uses it
+
+
+def _small_loops_env() -> dict:
+    return {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_extra_options={SMALL_LOOP_OPTION}".strip()}
+
+
+def small_loop_latencies(quick: bool) -> dict:
+    """:func:`sync_latencies` again in a process whose XLA_FLAGS raise the small-loop threshold
+    to ``SMALL_LOOP_BYTES``; there each baked-in call is also timed against the same call
+    compiled without the hoisting pass, in alternating rounds (see :func:`_hoisting_ab`)."""
+    return _fresh_process("--sync-latency-only", quick, _small_loops_env())
+
+
+def _small_calls(compiled) -> int:
+    """How many while loops XLA hoisted into one compiled function each."""
+    return compiled.as_text().count('xla_cpu_small_call="true"')
+
+
+def _probe_loop_hoisted() -> bool:
+    """Whether this process hoists a 4-trip while loop on 1024 float32 values (about 16 KB): not
+    under XLA's default threshold, yes under ``SMALL_LOOP_BYTES``."""
+    def f(x):
+        return jax.lax.while_loop(lambda c: c[0] < 4, lambda c: (c[0] + 1, jnp.sin(c[1]) * 1.0001), (0, x))[1]
+    return _small_calls(jax.jit(f).lower(jnp.ones(1024, jnp.float32)).compile()) > 0
+
+
+def _hoisting_ab(lim, dtype, rounds=5, reps=200) -> dict:
+    """The baked-in single-rotation call (``jit(lim.clamp)``) compiled as this process does and
+    without the small-loop hoisting pass, timed in alternating rounds: the best of the rounds'
+    median µs each, the hoisted loops in each, and whether the outputs are bit-identical."""
+    q1 = _data(1, dtype)[0]
+    on = jax.jit(lim.clamp).lower(q1).compile()
+    off = jax.jit(lim.clamp).lower(q1).compile(compiler_options=_NO_HOISTING)
+    same = bool(np.array_equal(np.asarray(on(q1)), np.asarray(off(q1)), equal_nan=True))
+    t_on, t_off = [], []
+    for _ in range(rounds):
+        t_on.append(np.median(_call_times(on, q1, reps=reps)))
+        t_off.append(np.median(_call_times(off, q1, reps=reps)))
+    return {"latency_us_hoisted": min(t_on) * 1e6, "latency_us_not_hoisted": min(t_off) * 1e6,
+            "small_calls": _small_calls(on), "small_calls_not_hoisted": _small_calls(off), "same_output": same}
+
+
 def _fresh_process(flag: str, quick: bool, env: dict | None = None):
     """``python -m experiments.bench FLAG [--quick]`` in a fresh interpreter (``env`` added to
     the environment); the JSON it prints last."""
@@ -270,13 +326,17 @@ def _sync_latency_main(quick: bool) -> None:
     lims = limits()
     if quick:
         lims = {k: lims[k] for k in _QUICK}
-    out = {"dispatch_reference": dispatch_reference()}
+    small = SMALL_LOOP_OPTION in os.environ.get("XLA_FLAGS", "")
+    out = {"dispatch_reference": dispatch_reference(), "probe_loop_hoisted": _probe_loop_hoisted()}
     for name, lim in lims.items():
         for dt in (np.float32, np.float64):
             t_compile = _compile_time(lim, dt)
             med, _, med_arg, _ = _latency(lim, dt)
-            out[f"{name}|{np.dtype(dt).name}"] = {
-                "latency_us": med * 1e6, "latency_us_limit_as_argument": med_arg * 1e6, "compile_s": t_compile}
+            row = {"latency_us": med * 1e6, "latency_us_limit_as_argument": med_arg * 1e6, "compile_s": t_compile,
+                   "small_calls": _small_calls(jax.jit(lim.clamp).lower(_data(1, dt)[0]).compile())}
+            if small:
+                row.update(_hoisting_ab(lim, dt))
+            out[f"{name}|{np.dtype(dt).name}"] = row
     print(json.dumps(out))
 
 
@@ -422,13 +482,20 @@ def main(argv=None):
     ref = dispatch_reference()
     sync = sync_latencies(quick)
     ref_sync = sync.pop("dispatch_reference")
+    small = small_loop_latencies(quick)
+    ref_small = small.pop("dispatch_reference")
+    probe = {"default": sync.pop("probe_loop_hoisted"), "small_loops": small.pop("probe_loop_hoisted")}
     for lr in lat:
-        fresh = sync[f"{lr['limit']}|{lr['dtype']}"]
+        key = f"{lr['limit']}|{lr['dtype']}"
+        fresh, sm = sync[key], small[key]
         lr["latency_us_sync_dispatch"], lr["compile_s_fresh_process"] = fresh["latency_us"], fresh["compile_s"]
         lr["latency_us_sync_dispatch_limit_as_argument"] = fresh["latency_us_limit_as_argument"]
+        lr["small_calls"] = fresh["small_calls"]
+        lr["small_loops"] = sm
     dispatch = {k: {"flops": v["flops"], "latency_us": v["latency_us"],
-                    "latency_us_sync_dispatch": ref_sync[k]["latency_us"]} for k, v in ref.items()}
-    progress("latency with synchronous dispatch")
+                    "latency_us_sync_dispatch": ref_sync[k]["latency_us"],
+                    "latency_us_sync_small_loops": ref_small[k]["latency_us"]} for k, v in ref.items()}
+    progress("latency with synchronous dispatch, default and with XLA's small-loop threshold raised")
     alloc = allocator_rows(quick)
     progress("float32 rows with glibc's mmap off / with huge pages")
     n_vmap = 1000 if quick else 100_000
@@ -486,6 +553,20 @@ def main(argv=None):
           "process). flops: XLA's estimate for one rotation; PJRT's CPU client runs calls under 1000 inline, "
           "others on a worker thread. The references are not limits: the dispatch cost alone, without and "
           "with a while loop.")
+    print(f"\nsingle-rotation latency, µs, synchronous dispatch, in a process with XLA_FLAGS="
+          f"--xla_backend_extra_options={SMALL_LOOP_OPTION} (probe loop hoisted: default {probe['default']}, "
+          f"here {probe['small_loops']}): baked in / as a jit argument / compile s; then the baked-in call "
+          "hoisted vs compiled without the hoisting pass, alternating rounds; while loops run as one function "
+          "(small calls) by default / here")
+    print(f"{'limit':<30} {'dtype':>7} {'sync':>8} {'sync arg':>8} {'compile':>7} | {'hoisted':>8} {'not':>8} "
+          f"{'same':>5} | {'calls':>5} {'here':>5}")
+    for lr in lat:
+        sm = lr["small_loops"]
+        print(f"{lr['limit']:<30} {lr['dtype']:>7} {sm['latency_us']:8.1f} {sm['latency_us_limit_as_argument']:8.1f} "
+              f"{sm['compile_s']:7.2f} | {sm['latency_us_hoisted']:8.1f} {sm['latency_us_not_hoisted']:8.1f} "
+              f"{str(sm['same_output']):>5} | {lr['small_calls']:5d} {sm['small_calls']:5d}")
+    for k, v in dispatch.items():
+        print(f"{'reference: ' + k:<30} {'float32':>7} {v['latency_us_sync_small_loops']:8.1f}")
     print("\none rotation, limit as a jit argument: µs per call of clamp and of clamp+VJP, their ratio, and "
           "XLA's flop estimate of each (calls under 1000 run inline)")
     print(f"{'limit':<30} {'dtype':>7} {'clamp':>7} {'+VJP':>7} {'vjp/c':>6} {'flops':>6} {'VJP fl':>6}")
@@ -513,7 +594,8 @@ def main(argv=None):
         print(f"  {r['joints']:>4} {r['rotations']:>9} {r['ns_per_rotation']:8.1f}")
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
-           "dispatch_reference": dispatch, "numpy": base, "float32_no_mmap": alloc["no_mmap"],
+           "dispatch_reference": dispatch, "small_loop_option": SMALL_LOOP_OPTION,
+           "small_loop_probe_hoisted": probe, "numpy": base, "float32_no_mmap": alloc["no_mmap"],
            "float32_hugetlb": alloc["hugetlb"], "vmap": vm,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
     def draw(plt):

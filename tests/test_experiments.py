@@ -66,6 +66,14 @@ def test_bench_quick():
         assert [r["limit"] for r in nm] == ["SwingTwist qvec swing_twist"]
         assert all(r["n"] == 1000 and r["dtype"] == "float32" and r["vjp_nan"] == 0 and r["clamp_ns"] > 0
                    for r in nm)
+    # the latencies again with XLA's small-loop threshold raised: the option reached that process
+    # (a probe loop of ~16 KB is hoisted there, not by default), and there the call compiled
+    # with and without the hoisting pass gives the same output
+    assert res["small_loop_probe_hoisted"] == {"default": False, "small_loops": True}
+    for lr in res["compile_latency"]:
+        sm = lr["small_loops"]
+        assert sm["same_output"] and sm["small_calls_not_hoisted"] == 0 and sm["small_calls"] >= lr["small_calls"]
+        assert min(sm["latency_us"], sm["latency_us_hoisted"], sm["latency_us_not_hoisted"], sm["compile_s"]) > 0
     ref = res["dispatch_reference"]
     assert ref["x*2"]["flops"] < 1000 < ref["sin(x@M)"]["flops"]
     # vmap over rotations against the batch call: same values, both timed, a peak measured
