@@ -297,20 +297,22 @@ def _probe_loop_hoisted() -> bool:
     return _small_calls(jax.jit(f).lower(jnp.ones(1024, jnp.float32)).compile()) > 0
 
 
-def _hoisting_ab(lim, dtype, rounds=5, reps=200) -> dict:
+def _hoisting_ab(lim, dtype, rounds=5, reps=200, checks=100) -> dict:
     """The baked-in single-rotation call (``jit(lim.clamp)``) compiled as this process does and
     without the small-loop hoisting pass, timed in alternating rounds: the best of the rounds'
-    median µs each, the hoisted loops in each, and whether the outputs are bit-identical."""
+    median µs each, the hoisted loops in each, and the largest difference of their outputs over
+    ``checks`` rotations (the two code generators may round differently: EllipticCylinder
+    3.6e-16 in float64; the others were bit-identical when this was written)."""
     q1 = _data(1, dtype)[0]
     on = jax.jit(lim.clamp).lower(q1).compile()
     off = jax.jit(lim.clamp).lower(q1).compile(compiler_options=_NO_HOISTING)
-    same = bool(np.array_equal(np.asarray(on(q1)), np.asarray(off(q1)), equal_nan=True))
+    diff = max(float(np.max(np.abs(np.asarray(on(x)) - np.asarray(off(x))))) for x in _data(checks, dtype))
     t_on, t_off = [], []
     for _ in range(rounds):
         t_on.append(np.median(_call_times(on, q1, reps=reps)))
         t_off.append(np.median(_call_times(off, q1, reps=reps)))
     return {"latency_us_hoisted": min(t_on) * 1e6, "latency_us_not_hoisted": min(t_off) * 1e6,
-            "small_calls": _small_calls(on), "small_calls_not_hoisted": _small_calls(off), "same_output": same}
+            "small_calls": _small_calls(on), "small_calls_not_hoisted": _small_calls(off), "max_abs_diff": diff}
 
 
 def _fresh_process(flag: str, quick: bool, env: dict | None = None):
@@ -557,14 +559,14 @@ def main(argv=None):
           f"--xla_backend_extra_options={SMALL_LOOP_OPTION} (probe loop hoisted: default {probe['default']}, "
           f"here {probe['small_loops']}): baked in / as a jit argument / compile s; then the baked-in call "
           "hoisted vs compiled without the hoisting pass, alternating rounds; while loops run as one function "
-          "(small calls) by default / here")
+          "(small calls) by default / here; diff: the largest output difference, hoisted vs not, 100 rotations")
     print(f"{'limit':<30} {'dtype':>7} {'sync':>8} {'sync arg':>8} {'compile':>7} | {'hoisted':>8} {'not':>8} "
-          f"{'same':>5} | {'calls':>5} {'here':>5}")
+          f"{'diff':>7} | {'calls':>5} {'here':>5}")
     for lr in lat:
         sm = lr["small_loops"]
         print(f"{lr['limit']:<30} {lr['dtype']:>7} {sm['latency_us']:8.1f} {sm['latency_us_limit_as_argument']:8.1f} "
               f"{sm['compile_s']:7.2f} | {sm['latency_us_hoisted']:8.1f} {sm['latency_us_not_hoisted']:8.1f} "
-              f"{str(sm['same_output']):>5} | {lr['small_calls']:5d} {sm['small_calls']:5d}")
+              f"{sm['max_abs_diff']:7.1e} | {lr['small_calls']:5d} {sm['small_calls']:5d}")
     for k, v in dispatch.items():
         print(f"{'reference: ' + k:<30} {'float32':>7} {v['latency_us_sync_small_loops']:8.1f}")
     print("\none rotation, limit as a jit argument: µs per call of clamp and of clamp+VJP, their ratio, and "

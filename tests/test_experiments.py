@@ -68,11 +68,12 @@ def test_bench_quick():
                    for r in nm)
     # the latencies again with XLA's small-loop threshold raised: the option reached that process
     # (a probe loop of ~16 KB is hoisted there, not by default), and there the call compiled
-    # with and without the hoisting pass gives the same output
+    # with and without the hoisting pass agrees to rounding
     assert res["small_loop_probe_hoisted"] == {"default": False, "small_loops": True}
     for lr in res["compile_latency"]:
         sm = lr["small_loops"]
-        assert sm["same_output"] and sm["small_calls_not_hoisted"] == 0 and sm["small_calls"] >= lr["small_calls"]
+        assert sm["max_abs_diff"] <= (1e-6 if lr["dtype"] == "float32" else 1e-14)
+        assert sm["small_calls_not_hoisted"] == 0 and sm["small_calls"] >= lr["small_calls"]
         assert min(sm["latency_us"], sm["latency_us_hoisted"], sm["latency_us_not_hoisted"], sm["compile_s"]) > 0
     ref = res["dispatch_reference"]
     assert ref["x*2"]["flops"] < 1000 < ref["sin(x@M)"]["flops"]
