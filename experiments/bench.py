@@ -297,14 +297,14 @@ def _probe_loop_hoisted() -> bool:
     return _small_calls(jax.jit(f).lower(jnp.ones(1024, jnp.float32)).compile()) > 0
 
 
-def _hoisting_ab(lim, dtype, rounds=5, reps=200, checks=100) -> dict:
-    """The baked-in single-rotation call (``jit(lim.clamp)``) compiled as this process does and
-    without the small-loop hoisting pass, timed in alternating rounds: the best of the rounds'
-    median µs each, the hoisted loops in each, and the largest difference of their outputs over
-    ``checks`` rotations (the two code generators may round differently: EllipticCylinder
-    3.6e-16 in float64; the others were bit-identical when this was written)."""
+def _hoisting_ab(lim, dtype, on, rounds=5, reps=200, checks=100) -> dict:
+    """The baked-in single-rotation call ``on`` (``jit(lim.clamp)`` compiled as this process
+    does) against the same call compiled without the small-loop hoisting pass, timed in
+    alternating rounds: the best of the rounds' median µs each, the hoisted loops in the latter,
+    and the largest difference of their outputs over ``checks`` rotations (the two code
+    generators may round differently: EllipticCylinder 3.6e-16 in float64; the others were
+    bit-identical when this was written)."""
     q1 = _data(1, dtype)[0]
-    on = jax.jit(lim.clamp).lower(q1).compile()
     off = jax.jit(lim.clamp).lower(q1).compile(compiler_options=_NO_HOISTING)
     diff = max(float(np.max(np.abs(np.asarray(on(x)) - np.asarray(off(x))))) for x in _data(checks, dtype))
     t_on, t_off = [], []
@@ -312,7 +312,7 @@ def _hoisting_ab(lim, dtype, rounds=5, reps=200, checks=100) -> dict:
         t_on.append(np.median(_call_times(on, q1, reps=reps)))
         t_off.append(np.median(_call_times(off, q1, reps=reps)))
     return {"latency_us_hoisted": min(t_on) * 1e6, "latency_us_not_hoisted": min(t_off) * 1e6,
-            "small_calls": _small_calls(on), "small_calls_not_hoisted": _small_calls(off), "max_abs_diff": diff}
+            "small_calls_not_hoisted": _small_calls(off), "max_abs_diff": diff}
 
 
 def _fresh_process(flag: str, quick: bool, env: dict | None = None):
@@ -334,10 +334,11 @@ def _sync_latency_main(quick: bool) -> None:
         for dt in (np.float32, np.float64):
             t_compile = _compile_time(lim, dt)
             med, _, med_arg, _ = _latency(lim, dt)
+            baked = jax.jit(lim.clamp).lower(_data(1, dt)[0]).compile()  # its loops, and the A/B's hoisted side
             row = {"latency_us": med * 1e6, "latency_us_limit_as_argument": med_arg * 1e6, "compile_s": t_compile,
-                   "small_calls": _small_calls(jax.jit(lim.clamp).lower(_data(1, dt)[0]).compile())}
+                   "small_calls": _small_calls(baked)}
             if small:
-                row.update(_hoisting_ab(lim, dt))
+                row.update(_hoisting_ab(lim, dt, baked))
             out[f"{name}|{np.dtype(dt).name}"] = row
     print(json.dumps(out))
 
