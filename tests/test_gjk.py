@@ -378,7 +378,7 @@ def test_chunked_batches_match_one_piece(monkeypatch):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
     monkeypatch.setattr(jl._gjk, "_CHUNK", 64)
     assert _while_states(jax.make_jaxpr(lim.clamp)(q))  # the clamp itself: the loop over chunks
-    _, lin = jax.linearize(lim.clamp, q)
+    _, lin = jax.jit(lambda q: jax.linearize(lim.clamp, q))(q)  # jitted: eager, it ran op by op
     # one loop in the linearization: project_convex's chunks of the 2 x 202 queries (v and the
     # antipodes), not the clamp's chunks of 202 rotations (each with project_convex's inside)
     assert _scan_lengths(jax.make_jaxpr(lin)(q)) == [-(-2 * 202 // 64)]
@@ -412,7 +412,7 @@ def test_polytope_from_columns_and_hull_points():
     np.testing.assert_allclose(np.asarray(lim.points), v, atol=1e-15)
     assert jl.SwingHull((-1, 1), v[:, :2]).points.shape == (9, 2)
     # the cotangent of a hull limit is a limit whose points are the gradient w.r.t. the points
-    g = jax.grad(lambda li: jnp.sum(li.clamp(jl.qvec_to_quat(jnp.asarray([0.9, 0.1, 0.0])))))(lim)
+    g = jax.jit(jax.grad(lambda li: jnp.sum(li.clamp(jl.qvec_to_quat(jnp.asarray([0.9, 0.1, 0.0]))))))(lim)
     assert g.points.shape == (9, 3) and np.isfinite(np.asarray(g.points)).all()
     with pytest.raises(ValueError, match="exactly one of vertices"):
         jl.Polytope()
@@ -455,6 +455,11 @@ def test_single_rotation_hull_clamp_keeps_buffers_small(dtype):
         assert sizes and max(sizes) <= 512, max(sizes)
 
 
+@jax.jit  # one compile per shape structure (eager: one per op)
+def _interior_and_supports(s, us):
+    return s.interior_point(), jax.vmap(s.support)(us)
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_interior_point_and_stopping_query(dtype):
     """interior_point() is a point of each shape, the default too (u·x <= u·s(u) in 256 random
@@ -487,11 +492,11 @@ def test_interior_point_and_stopping_query(dtype):
             if dim == 3:
                 shapes.append(Box(jnp.asarray(rng.uniform(0.1, 1, 3), dtype)))
             for s in shapes:
-                x = s.interior_point()
+                x, su = (np.asarray(a) for a in _interior_and_supports(s, us))
                 assert x.shape == (dim,)
-                hs = jax.vmap(lambda u: u @ s.support(u))(us)
-                scale = 1 + float(jnp.abs(jax.vmap(s.support)(us)).max())
-                assert float(jnp.max(us @ x - hs)) <= tol * scale * 4, type(s).__name__
+                un = np.asarray(us)
+                scale = 1 + float(np.abs(su).max())
+                assert float(np.max(un @ x - np.sum(un * su, -1))) <= tol * scale * 4, type(s).__name__
         verts = jnp.asarray(rng.normal(size=(32, 12, dim)) * rng.uniform(0.01, 2, (32, 1, 1)), dtype)
 
         def iters(vs):
@@ -508,13 +513,15 @@ def test_batched_polytope_support_is_the_first_maximum():
     from jaxlimits._gjk import _first_argmax
 
     rng = np.random.default_rng(3)
+    first = jax.jit(_first_argmax)  # one compile per size (eager: one per op and size)
     for n in (1, 2, 3, 5, 8, 31, 32, 33, 100):
         s = rng.integers(0, 4, (n, 64)).astype(np.float32)
-        np.testing.assert_array_equal(np.asarray(_first_argmax(jnp.asarray(s))), np.argmax(s, 0))
+        np.testing.assert_array_equal(np.asarray(first(jnp.asarray(s))), np.argmax(s, 0))
     box = jl.Polytope(np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float))
     u = np.concatenate([np.eye(3), -np.eye(3), rng.normal(size=(20, 3))])
-    batched = np.stack(box._supports(tuple(jnp.asarray(u[:, j]) for j in range(3))), -1)
-    np.testing.assert_array_equal(batched, np.asarray(jax.vmap(box.support)(jnp.asarray(u))))
+    both = jax.jit(lambda sh, u: (sh._supports(tuple(u[:, j] for j in range(3))), jax.vmap(sh.support)(u)))
+    batched, single = both(box, jnp.asarray(u))
+    np.testing.assert_array_equal(np.stack(batched, -1), np.asarray(single))
 
 
 def test_float32_near_ties_keep_points_and_gradients():
@@ -560,13 +567,14 @@ def test_polytope_supports_at_the_stored_point():
     pick = np.array([4, 0, 4, 2, 5])
     x = tuple(v[pick, j] for j in range(3))
     u = tuple(-v[pick, j] for j in range(3))  # never the vertex's own support direction
-    got = np.stack(poly._supports_at(u, x), -1)
+    at = jax.jit(lambda sh, u, x: sh._supports_at(u, x))  # jitted: eager, each op compiled on its own
+    got = np.stack(at(poly, u, x), -1)
     np.testing.assert_array_equal(got, np.asarray(v)[pick])
     # the first of equal points; and its derivative w.r.t. the vertices is that row's
     dup = jl.Polytope(jnp.concatenate([v[:2], v[:1]]))
-    np.testing.assert_array_equal(np.asarray(dup._supports_at(u[:1], (v[:1, 0], v[:1, 1], v[:1, 2]))[0]),
+    np.testing.assert_array_equal(np.asarray(at(dup, u[:1], (v[:1, 0], v[:1, 1], v[:1, 2]))[0]),
                                   np.asarray(v[:1, 0]))
-    jac = jax.jacfwd(lambda vv: jnp.stack(jl.Polytope(vv)._supports_at(u, x), -1))(v)
+    jac = jax.jit(jax.jacfwd(lambda vv: jnp.stack(jl.Polytope(vv)._supports_at(u, x), -1)))(v)
     np.testing.assert_array_equal(np.asarray(jac), np.einsum("ij,ab->iajb", np.eye(6)[pick], np.eye(3)))
 
 
@@ -609,7 +617,7 @@ def test_rounded_box_derivatives_match_the_closed_form():
         return ball + poly if variant == 1 else poly + ball
 
     p = jnp.asarray(np.random.default_rng(0).normal(size=(1500, 3)))
-    ref = jax.vmap(jax.jacfwd(exact, argnums=(0, 1, 2)), in_axes=(0, None, None))(p, 1.0, rad)
+    ref = jax.jit(jax.vmap(jax.jacfwd(exact, argnums=(0, 1, 2)), in_axes=(0, None, None)))(p, 1.0, rad)
     for variant in (0, 1, 2):
         f = lambda x, s, r, variant=variant: jl.project_convex(x, rounded(s, r, variant), max_iters=256)  # noqa: E731
         got = jax.jit(jax.vmap(jax.jacfwd(f, argnums=(0, 1, 2)), in_axes=(0, None, None)))(p, 1.0, rad)

@@ -23,13 +23,15 @@ _PAD = 2048  # the property test pads every batch to this length: one compile pe
 
 
 def _padded(f, limit, x, *args):
-    """f(limit, x, *args) on x padded (with identities) to _PAD rows; the first len(x) rows back."""
-    x = jnp.asarray(x)
+    """f(limit, x, *args) on x padded (with identities) to _PAD rows; the first len(x) rows back, as
+    a NumPy array (padded and sliced in NumPy: eager jax ops compile once per shape each)."""
+    x = np.asarray(x)
     n = x.shape[0]
     assert n <= _PAD
-    pad = jnp.zeros((_PAD - n, 4), x.dtype).at[:, 0].set(1)
-    args = [jnp.concatenate([a, jnp.zeros((_PAD - n,), a.dtype)]) for a in args]
-    return f(limit, jnp.concatenate([x, pad]), *args)[:n]
+    pad = np.zeros((_PAD - n, 4), x.dtype)
+    pad[:, 0] = 1
+    args = [np.concatenate([np.asarray(a), np.zeros((_PAD - n,), np.asarray(a).dtype)]) for a in args]
+    return np.asarray(f(limit, np.concatenate([x, pad]), *args))[:n]
 
 
 def clamp(lim, x):
@@ -49,7 +51,7 @@ def _rotations(limit, n, seed, dtype):
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return jnp.asarray(q, dtype)
+    return np.asarray(q, dtype)
 
 
 def _tol(dtype):
@@ -391,7 +393,7 @@ def test_batched_limits_and_jit_spellings():
         swing=(jnp.asarray(rng.uniform(0.2, 1, n)), jnp.asarray(rng.uniform(0.2, 1, n))),
     )
     q = jnp.asarray(random_quats(n, seed=1))
-    out = jax.vmap(lambda lim, x: lim.clamp(x))(lims, q)
+    out = jax.jit(jax.vmap(lambda lim, x: lim.clamp(x)))(lims, q)  # eager vmap: op by op
     for i in range(n):
         one = jl.SwingTwist((lims.twist[i, 0], lims.twist[i, 1]), (lims.swing[i, 0, 1], lims.swing[i, 1, 1]))
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(one.clamp(q[i])), atol=1e-14)

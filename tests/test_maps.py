@@ -232,10 +232,11 @@ def test_jacobians_match_finite_differences(name):
     q = random_quats(40, seed=12)
     q = q * np.sign(q[:, :1])
     q = q[(q[:, 0] > 0.1) & (q[:, 0] < 0.999)]
+    jac_fwd, jac_rev = jax.jit(jax.jacfwd(f)), jax.jit(jax.jacrev(f))  # eager, each op compiled on its own
     for qi in q[:12]:
         x = jnp.asarray(qi)
-        jf = np.asarray(jax.jacfwd(f)(x))
-        jr = np.asarray(jax.jacrev(f)(x))
+        jf = np.asarray(jac_fwd(x))
+        jr = np.asarray(jac_rev(x))
         np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
         fd = fd_jacobian(lambda y: f(jnp.asarray(y)), qi)
         np.testing.assert_allclose(jr, fd, rtol=1e-6, atol=1e-6 * max(1, np.abs(fd).max()))

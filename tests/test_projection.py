@@ -78,7 +78,7 @@ def test_optimistix_cross_check_values_and_gradients():
     def loss_optx(pp, rr):
         return jnp.sum(jax.vmap(jl.project_optimistix)(pp, rr)[0] * w)
 
-    g1 = jax.grad(loss_ours, argnums=(0, 1))(pj[sel], rj[sel])
+    g1 = jax.jit(jax.grad(loss_ours, argnums=(0, 1)))(pj[sel], rj[sel])
     g2 = jax.jit(jax.grad(loss_optx, argnums=(0, 1)))(pj[sel], rj[sel])
     for a, b in zip(g1, g2):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-9)
@@ -112,7 +112,7 @@ def test_gradients_match_finite_differences(dim):
         n_checked += 1
     assert n_checked == 60
     # inside: identity Jacobian w.r.t. the point and zero w.r.t. the radii
-    j = jax.jacrev(lambda pp, rr: f(pp, rr), argnums=(0, 1))(jnp.full(dim, 0.1), jnp.ones(dim))
+    j = jax.jit(jax.jacrev(lambda pp, rr: f(pp, rr), argnums=(0, 1)))(jnp.full(dim, 0.1), jnp.ones(dim))
     np.testing.assert_array_equal(np.asarray(j[0]), np.eye(dim))
     np.testing.assert_array_equal(np.asarray(j[1]), np.zeros((dim, dim)))
 
@@ -130,8 +130,8 @@ def test_gradients_finite_everywhere(dim, dtype):
     gp, gr = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(p), jnp.asarray(r))
     assert np.all(np.isfinite(np.asarray(gp))) and np.all(np.isfinite(np.asarray(gr)))
     # forward mode as well
-    _, tan = jax.jvp(lambda pp, rr: PROJ[dim](pp, rr), (jnp.asarray(p), jnp.asarray(r)),
-                     (jnp.ones_like(jnp.asarray(p)), jnp.ones_like(jnp.asarray(r))))
+    tan = jax.jit(lambda pp, rr: jax.jvp(PROJ[dim], (pp, rr), (jnp.ones_like(pp), jnp.ones_like(rr)))[1])(
+        jnp.asarray(p), jnp.asarray(r))
     assert np.all(np.isfinite(np.asarray(tan)))
 
 
@@ -143,7 +143,7 @@ def test_vmap_and_broadcasting(shape):
     out = jl.project_ellipse(p, r)
     assert out.shape == (*shape, 2)
     flat = p.reshape(-1, 2)
-    ref = jax.vmap(lambda x: jl.project_ellipse(x, r))(flat)
+    ref = jax.jit(jax.vmap(lambda x: jl.project_ellipse(x, r)))(flat)
     # the same values up to rounding: XLA fuses (and rounds) differently per shape (eager,
     # batched, vmapped), so bitwise equality is not something the user gets from XLA
     np.testing.assert_allclose(np.asarray(out).reshape(-1, 2), np.asarray(ref), rtol=4 * np.finfo(float).eps, atol=0)

@@ -130,7 +130,7 @@ def test_clamp_angle_nearest_by_angle_not_sin():
     lo, hi = np.deg2rad(-10.0), np.deg2rad(170.0)
     assert np.isclose(float(jl.clamp_angle(np.deg2rad(-160.0), lo, hi)), hi)
     assert np.isclose(float(jl.clamp_angle(np.deg2rad(-20.0), lo, hi)), lo)
-    g = jax.grad(lambda t: jl.clamp_angle(t, lo, hi))
+    g = jax.jit(jax.grad(lambda t: jl.clamp_angle(t, lo, hi)))
     assert float(g(0.3)) == 1.0 and float(g(-1.0)) == 0.0
     out = jl.clamp_angle(jnp.linspace(-7, 7, 30, dtype=jnp.float32), jnp.float32(-1), jnp.float32(2))
     assert out.dtype == jnp.float32 and np.all((out >= -1) & (out <= 2))
@@ -168,7 +168,7 @@ def test_clamp_half_angle_matches_clamp_angle(dtype):
 def test_clamp_half_angle_gradients():
     """Inside: identity in (c, s), nothing w.r.t. the limits; outside: the limit's (cos, sin)."""
     lo, hi = -0.4, 1.1
-    f = jax.jacrev(lambda c, s, a, b: jnp.stack(jl.clamp_half_angle(c, s, a, b)), argnums=(0, 1, 2, 3))
+    f = jax.jit(jax.jacrev(lambda c, s, a, b: jnp.stack(jl.clamp_half_angle(c, s, a, b)), argnums=(0, 1, 2, 3)))
     for th, (dc, ds, dlo, dhi) in [
         (0.3, ([1, 0], [0, 1], [0, 0], [0, 0])),
         (2.0, ([0, 0], [0, 0], [0, 0], [-np.sin(hi / 2) / 2, np.cos(hi / 2) / 2])),
