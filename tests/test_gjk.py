@@ -484,6 +484,7 @@ def test_interior_point_and_stopping_query(dtype):
     tol = 8 * np.finfo(dtype).eps
     for dim in (2, 3):
         us = jnp.asarray(rng.normal(size=(256, dim)), dtype)
+        un = np.asarray(us)
         for n in (1, 2, 12):
             v = rng.normal(size=(n, dim)) * rng.uniform(0.01, 2) + rng.normal(size=dim)
             poly = jl.Polytope(v.astype(dtype))
@@ -494,7 +495,6 @@ def test_interior_point_and_stopping_query(dtype):
             for s in shapes:
                 x, su = (np.asarray(a) for a in _interior_and_supports(s, us))
                 assert x.shape == (dim,)
-                un = np.asarray(us)
                 scale = 1 + float(np.abs(su).max())
                 assert float(np.max(un @ x - np.sum(un * su, -1))) <= tol * scale * 4, type(s).__name__
         verts = jnp.asarray(rng.normal(size=(32, 12, dim)) * rng.uniform(0.01, 2, (32, 1, 1)), dtype)

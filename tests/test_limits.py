@@ -22,16 +22,15 @@ _CONTAINS = eqx.filter_jit(lambda lim, x, atol=None: lim.contains(x, atol))
 _PAD = 2048  # the property test pads every batch to this length: one compile per limit structure
 
 
-def _padded(f, limit, x, *args):
-    """f(limit, x, *args) on x padded (with identities) to _PAD rows; the first len(x) rows back, as
-    a NumPy array (padded and sliced in NumPy: eager jax ops compile once per shape each)."""
+def _padded(f, limit, x):
+    """f(limit, x) on x padded (with identities) to _PAD rows; the first len(x) rows back, as a
+    NumPy array (padded and sliced in NumPy: eager jax ops compile once per shape each)."""
     x = np.asarray(x)
     n = x.shape[0]
     assert n <= _PAD
     pad = np.zeros((_PAD - n, 4), x.dtype)
     pad[:, 0] = 1
-    args = [np.concatenate([np.asarray(a), np.zeros((_PAD - n,), np.asarray(a).dtype)]) for a in args]
-    return np.asarray(f(limit, np.concatenate([x, pad]), *args))[:n]
+    return np.asarray(f(limit, np.concatenate([x, pad])))[:n]
 
 
 def clamp(lim, x):
@@ -47,7 +46,7 @@ def _rotations(limit, n, seed, dtype):
     rng = np.random.default_rng(seed)
     u = random_quats(n, seed)
     near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
-    c = np.asarray(_padded(_CLAMP, limit, jnp.asarray(u[: n // 2], dtype)), np.float64)
+    c = np.asarray(_padded(_CLAMP, limit, np.asarray(u[: n // 2], dtype)), np.float64)
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
