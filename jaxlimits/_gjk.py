@@ -590,10 +590,12 @@ def _start(shape: ConvexShape, pv: tuple) -> tuple[tuple, tuple]:
 def _stopping_query(shape: ConvexShape, dtype) -> Array:
     """A point ``(d,)`` of the shape at which GJK stops at once: the axis support x farthest from
     c = ``shape.interior_point()``, which :func:`_start` picks for itself, as (x − c)·(y − c)
-    <= |x − c|² for every other candidate y. A filler query for lanes whose result is unused."""
+    <= |x − c|² for every other candidate y. A filler query for lanes whose result is unused, so
+    a constant for the derivative (as a function of the points, XLA compiled its transpose: a
+    202-rotation ConvexHull clamp's gradient, float64, had 320 kernels against 262)."""
     _, cands = _axis_supports(shape, dtype)
     c = _components(shape.interior_point().astype(dtype))
-    return jnp.stack(_first_max([_dot(_sub(w, c), _sub(w, c)) for w in cands], cands))
+    return jax.lax.stop_gradient(jnp.stack(_first_max([_dot(_sub(w, c), _sub(w, c)) for w in cands], cands)))
 
 
 def _gjk(p: Array, shape: ConvexShape, max_iters: int):

@@ -899,10 +899,7 @@ class ConvexHull(JointLimit):
 
     def _clamp(self, q):
         hull = Polytope(columns=[c.astype(q.dtype) for c in self.columns])
-        # one for all chunks; a constant for the derivative: its lanes' results are never selected
-        # (as a function of the points its transpose was 24 of the 320 XLA kernels of a ConvexHull
-        # clamp's gradient)
-        filler = jax.lax.stop_gradient(_stopping_query(hull, q.dtype))
+        filler = _stopping_query(hull, q.dtype)  # one for all chunks
         # the whole clamp chunk by chunk (the hull is one for all rotations, nothing to
         # broadcast): the two clamps of ±v and their quaternions never exist at full size (peak
         # 4.7x the input at 10^6 rotations). Differentiated, the clamp on the whole batch, with
