@@ -26,6 +26,10 @@ All figures come from one run on one machine, side by side:
   mappings (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), beside the default allocator, which maps
   every block over 32 MB afresh per call and faults it in page by page (see README), and XLA's
   temporaries per call;
+- a kernel profile of the floor, the clamp and clamp+VJP of SwingTwist qvec swing_twist, float32,
+  at the largest size, under each of the three allocators: XLA's kernels from the compiled HLO
+  and, from a ``jax.profiler`` trace, each kernel's time, runs per call (a loop's trips) and the
+  bytes it moves per rotation (operands + result);
 - a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
   writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
   timed on the same data, and its agreement with the JAX result;
@@ -41,10 +45,14 @@ Prints tables, writes experiments/results/bench.json and bench.png (log-log scal
 from __future__ import annotations
 
 import argparse
+import glob
+import gzip
 import json
 import os
+import re
 import subprocess
 import sys
+import tempfile
 import time
 
 import jax
@@ -367,8 +375,94 @@ def _f32_big_main(quick: bool) -> None:
     lims = limits()
     lims = {k: lims[k] for k in _QUICK} if quick else {k: v for k, v in lims.items() if "Hull" not in k}
     n = 1000 if quick else 1_000_000
-    print(json.dumps([measure(name, lim, n, np.float32) for name, lim in lims.items()]))
+    print(json.dumps({"rows": [measure(name, lim, n, np.float32) for name, lim in lims.items()],
+                      "profile": profile_rows(quick)}))
 
+
+# ----------------------------------------------------------------------------- kernel profile
+
+_NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "conditional"}
+_ITEMSIZE = {"f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1, "s8": 1, "u8": 1}
+
+
+def _hlo_kernels(compiled) -> dict[str, dict]:
+    """The kernels of a compiled CPU call, from its optimized HLO: every instruction of the entry
+    computation and of while-loop bodies and conditions that is not bookkeeping (parameters,
+    tuples, bitcasts, the loops themselves), as ``{name: {"op", "bytes", "in_loop"}}``, where
+    ``bytes`` is the sizes of its operands and result (each read or written once: the memory
+    traffic of one pass; a kernel in a loop runs once per trip)."""
+    text = re.sub(r"/\*.*?\*/", "", compiled.as_text())
+    comps, loops = {}, set()
+    for block in re.split(r"\n(?=\S)", text):
+        head = re.match(r"(ENTRY )?%?([\w.\-]+) ", block)
+        if head:  # a computation's header line, then its instructions (its closing brace is a block of its own)
+            comps[("ENTRY" if head.group(1) else "") + head.group(2)] = block.split("\n")[1:]
+    for lines in comps.values():
+        for ln in lines:
+            loops.update(re.findall(r"(?:body|condition)=%([\w.\-]+)", ln))
+    shapes, out = {}, {}
+    for cname, lines in comps.items():
+        if not (cname.startswith("ENTRY") or cname in loops):
+            continue
+        for ln in lines:
+            m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ([\w\-]+)\(([^)]*)\)", ln)
+            if not m:
+                continue
+            name, shape, op, args = m.groups()
+            shapes[name] = sum(_ITEMSIZE.get(t, 4) * int(np.prod([int(d) for d in dims.split(",") if d] or [1]))
+                               for t, dims in re.findall(r"\b([a-z]+\d*)\[([\d,]*)\]", shape))
+            if op not in _NOT_KERNELS:
+                operands = re.findall(r"%([\w.\-]+)", args)
+                out[name] = {"op": op, "bytes": shapes[name] + sum(shapes.get(a, 0) for a in operands),
+                             "in_loop": cname in loops}
+    return out
+
+
+def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
+    """XLA's kernels of the jitted ``fn(*args)`` for ``n`` rotations and their time, from a
+    ``jax.profiler`` trace of ``reps`` calls (XLA's CPU runtime records one event per kernel run,
+    named after its HLO instruction, spanning its partitions on the worker threads): per kernel
+    ns per rotation per call, runs per call (a loop's trips) and the bytes one run moves;
+    ``kernel_ns`` their sum (the loops' own bookkeeping left out), ``wall_ns`` the calls' time."""
+    f = jax.jit(fn)
+    kernels = _hlo_kernels(f.lower(*args).compile())
+    jax.block_until_ready(f(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                jax.block_until_ready(f(*args))
+            wall = time.perf_counter() - t0
+        (path,) = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
+        with gzip.open(path) as fh:
+            events = [e for e in json.load(fh)["traceEvents"] if e.get("ph") == "X" and e.get("name") in kernels]
+    rows = {}
+    for e in events:
+        r = rows.setdefault(e["name"], {"kernel": e["name"], "ns": 0.0, "runs": 0.0})
+        r["ns"] += e["dur"] * 1e3 / reps / n
+        r["runs"] += 1 / reps
+    for name, r in rows.items():
+        r.update(op=kernels[name]["op"], bytes_per_rotation=kernels[name]["bytes"] / n,
+                 in_loop=kernels[name]["in_loop"])
+    rows = sorted(rows.values(), key=lambda r: -r["ns"])
+    return {"n": n, "kernels": len(kernels), "kernels_in_loops": sum(k["in_loop"] for k in kernels.values()),
+            "kernel_ns": sum(r["ns"] for r in rows), "wall_ns": wall / reps / n * 1e9,
+            "bytes_per_rotation": sum(r["bytes_per_rotation"] * r["runs"] for r in rows),
+            "rows": rows}
+
+
+def profile_rows(quick: bool) -> dict:
+    """:func:`kernel_profile` of the floor, the clamp and clamp+VJP of the issue's target row
+    (SwingTwist qvec swing_twist, float32) at the largest batch."""
+    name = _QUICK[0]
+    lim = limits()[name]
+    n = 1000 if quick else 1_000_000
+    q = jnp.asarray(_data(n, np.float32))
+    ct = jnp.cos(3 * q)
+    calls = {"floor": (floor_fn, (q,)), "clamp": (lim.clamp, (q,)),
+             "clamp+VJP": (lambda x, t: jax.vjp(lim.clamp, x)[1](t)[0], (q, ct))}
+    return {"limit": name, "dtype": "float32",
+            **{k: kernel_profile(f, args, n, reps=2 if quick else 5) for k, (f, args) in calls.items()}}
 
 # ----------------------------------------------------------------------------- NumPy baseline
 
@@ -500,7 +594,11 @@ def main(argv=None):
                     "latency_us_sync_small_loops": ref_small[k]["latency_us"]} for k, v in ref.items()}
     progress("latency with synchronous dispatch, default and with XLA's small-loop threshold raised")
     alloc = allocator_rows(quick)
+    prof = {k: alloc[k].pop("profile") for k in ("no_mmap", "hugetlb")}
+    alloc = {k: v["rows"] for k, v in alloc.items()}
     progress("float32 rows with glibc's mmap off / with huge pages")
+    prof = {"default": profile_rows(quick), **prof}
+    progress("kernel profiles")
     n_vmap = 1000 if quick else 100_000
     vm = [vmap_row(name, lim, n_vmap, dt, 2 if quick else 5) for name, lim in lims.items()
           for dt in (np.float32, np.float64)]
@@ -542,6 +640,17 @@ def main(argv=None):
     print("glibc maps allocations over 32 MB (its largest mmap threshold) fresh on every call and unmaps them "
           "on free: each call then faults in (and the kernel zeroes) every page of its temporaries, once per "
           "4 KB page, or once per 2 MB with huge pages. temp MB: the clamp's (XLA's memory analysis).")
+    print(f"\nXLA's kernels of {prof['default']['limit']} float32, n = {big}, from jax.profiler traces: kernels "
+          "(in loops), their time and the call's, ns per rotation, bytes one run of each moves per rotation "
+          "(operands + result, loops' trips counted); then the slowest kernels, ns / bytes per rotation")
+    print(f"{'allocator':<9} {'call':<9} {'kernels':>7} {'loops':>5} {'kern ns':>7} {'wall ns':>7} {'B/rot':>6} "
+          "| slowest")
+    for alloc_name, pr in prof.items():
+        for call in ("floor", "clamp", "clamp+VJP"):
+            p = pr[call]
+            top = ", ".join(f"{r['kernel']} {r['ns']:.1f}/{r['bytes_per_rotation']:.0f}" for r in p["rows"][:3])
+            print(f"{alloc_name:<9} {call:<9} {p['kernels']:7d} {p['kernels_in_loops']:5d} {p['kernel_ns']:7.1f} "
+                  f"{p['wall_ns']:7.1f} {p['bytes_per_rotation']:6.0f} | {top}")
     print("\nsingle-rotation latency, µs (jitted, dispatch included): limit baked in (jit(lim.clamp)) / "
           "limit as a jit argument")
     print(f"{'limit':<30} {'dtype':>7} {'flops':>6} {'default':>8} {'def. arg':>8} {'sync':>8} {'sync arg':>8}")
@@ -599,7 +708,7 @@ def main(argv=None):
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
            "dispatch_reference": dispatch, "small_loop_option": SMALL_LOOP_OPTION,
            "small_loop_probe_hoisted": probe, "numpy": base, "float32_no_mmap": alloc["no_mmap"],
-           "float32_hugetlb": alloc["hugetlb"], "vmap": vm,
+           "float32_hugetlb": alloc["hugetlb"], "kernel_profile": prof, "vmap": vm,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
     def draw(plt):
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))

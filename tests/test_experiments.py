@@ -4,7 +4,9 @@ import json
 import os
 
 import numpy as np
+import pytest
 
+import jaxlimits as jl
 from experiments import __main__ as demo
 from experiments import bench, bench_convex, bench_projection
 from experiments.output import RESULTS
@@ -75,6 +77,17 @@ def test_bench_quick():
         assert sm["max_abs_diff"] <= (1e-6 if lr["dtype"] == "float32" else 1e-14)
         assert sm["small_calls_not_hoisted"] == 0 and sm["small_calls"] >= lr["small_calls"]
         assert min(sm["latency_us"], sm["latency_us_hoisted"], sm["latency_us_not_hoisted"], sm["compile_s"]) > 0
+    # jax.profiler kernel profiles of that row in each allocator's process: the floor is one kernel
+    # reading and writing the (n, 4) float32 array; the clamp's Newton loop body runs once per step
+    for pr in res["kernel_profile"].values():
+        assert pr["limit"] == "SwingTwist qvec swing_twist" and pr["dtype"] == "float32"
+        fl, cl, vj = pr["floor"], pr["clamp"], pr["clamp+VJP"]
+        assert fl["kernels"] == len(fl["rows"]) == 1 and fl["bytes_per_rotation"] == 32
+        assert 1 < cl["kernels"] < vj["kernels"] and cl["kernels_in_loops"] >= 1
+        assert max(r["runs"] for r in cl["rows"]) == jl.default_steps(2, np.float32)
+        for p in (fl, cl, vj):
+            assert p["rows"] and all(r["ns"] > 0 and r["runs"] >= 1 for r in p["rows"])
+            assert p["kernel_ns"] == pytest.approx(sum(r["ns"] for r in p["rows"])) and p["wall_ns"] > 0
     ref = res["dispatch_reference"]
     assert ref["x*2"]["flops"] < 1000 < ref["sin(x@M)"]["flops"]
     # vmap over rotations against the batch call: same values, both timed, a peak measured
