@@ -438,11 +438,11 @@ def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
             events = [e for e in json.load(fh)["traceEvents"] if e.get("ph") == "X" and e.get("name") in kernels]
     rows = {}
     for e in events:
-        r = rows.setdefault(e["name"], {"kernel": e["name"], "ns": 0.0, "runs": 0.0})
+        r = rows.setdefault(e["name"], {"kernel": e["name"], "ns": 0.0, "runs": 0})
         r["ns"] += e["dur"] * 1e3 / reps / n
-        r["runs"] += 1 / reps
+        r["runs"] += 1
     for name, r in rows.items():
-        r.update(op=kernels[name]["op"], bytes_per_rotation=kernels[name]["bytes"] / n,
+        r.update(runs=r["runs"] / reps, op=kernels[name]["op"], bytes_per_rotation=kernels[name]["bytes"] / n,
                  in_loop=kernels[name]["in_loop"])
     rows = sorted(rows.values(), key=lambda r: -r["ns"])
     return {"n": n, "kernels": len(kernels), "kernels_in_loops": sum(k["in_loop"] for k in kernels.values()),
