@@ -285,16 +285,21 @@ def _nan_where_invalid(qn: Array, out: Array) -> Array:
     return jnp.where(jnp.isnan(qn[..., :1]), jnp.nan, out)
 
 
-def _project_quadrants(point: Array, radii22: Array) -> Array:
+def _project_quadrants(point: Array, radii22: Array, reciprocals: bool = False) -> Array:
     """Closest point of the convex set made of four quarter-ellipses (radii per half-axis).
 
     For a point in one quadrant the closest point is that quadrant's ellipse's, since the
     neighbouring quarters lie on the inner side of its tangent there (the pieces meet with
     matching tangents on the axes). ``radii22 (..., 2, 2)``: [axis][negative, positive].
+    ``reciprocals``: the inside tests multiply by ``1 / radii22`` (see :func:`_project_parts`).
     """
     p = [point[..., i] for i in range(2)]
     r = [jnp.where(pi >= 0, radii22[..., i, 1], radii22[..., i, 0]) for i, pi in enumerate(p)]
-    c, _ = _project_parts(p, r, None, default_steps(2, point.dtype))
+    inv = None
+    if reciprocals:  # per limit, not per rotation (see _project_parts)
+        inv22 = 1 / radii22
+        inv = [jnp.where(pi >= 0, inv22[..., i, 1], inv22[..., i, 0]) for i, pi in enumerate(p)]
+    c, _ = _project_parts(p, r, None, default_steps(2, point.dtype), inv)
     return jnp.stack(c, axis=-1)
 
 
@@ -697,7 +702,14 @@ class SwingTwist(_SwingTwistBase):
         return cls(deg(twist), deg(swing), **kwargs)
 
     def _project_swing(self, u):
-        return _project_quadrants(u, _SPACE_RADIUS[self.space](self.swing.astype(u.dtype)))
+        # The inside tests by reciprocals: two stored arrays fewer, so at 10^6 float32 rotations
+        # the qvec clamp's XLA temporaries are 30.5 MB instead of 38.1, under glibc's 32 MB mmap
+        # threshold, and reused between calls instead of mapped and faulted in afresh (A/B, one
+        # process, default allocator, four runs: clamp 44-50 -> 28-44 ns swing_twist, 46.7 -> 33.1
+        # twist_swing; mrp and expmap (42.0 -> 34.3 MB) within noise at 262144 and 10^6; outputs
+        # within 2.4e-7 where a point's inside test rounds the other way). EllipticCylinder,
+        # tried the same way, got slower (clamp+VJP 443 -> 543 ns).
+        return _project_quadrants(u, _SPACE_RADIUS[self.space](self.swing.astype(u.dtype)), reciprocals=True)
 
 
 # ----------------------------------------------------------------------------- volume limits
