@@ -364,9 +364,10 @@ _HUGETLB_ENV = {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1"}
 
 
 def allocator_rows(quick: bool) -> dict:
-    """The float32 rows at the largest size again, each in a fresh process with glibc tuned:
-    ``no_mmap`` (mmap off, one arena: ``_NO_MMAP_ENV``) and ``hugetlb`` (huge pages on its
-    mappings: ``_HUGETLB_ENV``). What the page faults on fresh temporaries cost. Not the hulls."""
+    """The float32 rows at the largest size again (``"rows"``), and :func:`profile_rows`
+    (``"profile"``), each in a fresh process with glibc tuned: ``no_mmap`` (mmap off, one arena:
+    ``_NO_MMAP_ENV``) and ``hugetlb`` (huge pages on its mappings: ``_HUGETLB_ENV``). What the
+    page faults on fresh temporaries cost. Not the hulls."""
     return {"no_mmap": _fresh_process("--f32-big-only", quick, _NO_MMAP_ENV),
             "hugetlb": _fresh_process("--f32-big-only", quick, _HUGETLB_ENV)}
 
@@ -424,8 +425,8 @@ def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
     named after its HLO instruction, spanning its partitions on the worker threads): per kernel
     ns per rotation per call, runs per call (a loop's trips) and the bytes one run moves;
     ``kernel_ns`` their sum (the loops' own bookkeeping left out), ``wall_ns`` the calls' time."""
-    f = jax.jit(fn)
-    kernels = _hlo_kernels(f.lower(*args).compile())
+    f = jax.jit(fn).lower(*args).compile()  # the executable whose HLO is read is the one traced
+    kernels = _hlo_kernels(f)
     jax.block_until_ready(f(*args))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
@@ -594,10 +595,9 @@ def main(argv=None):
                     "latency_us_sync_small_loops": ref_small[k]["latency_us"]} for k, v in ref.items()}
     progress("latency with synchronous dispatch, default and with XLA's small-loop threshold raised")
     alloc = allocator_rows(quick)
-    prof = {k: alloc[k].pop("profile") for k in ("no_mmap", "hugetlb")}
-    alloc = {k: v["rows"] for k, v in alloc.items()}
     progress("float32 rows with glibc's mmap off / with huge pages")
-    prof = {"default": profile_rows(quick), **prof}
+    prof = {"default": profile_rows(quick), **{k: v["profile"] for k, v in alloc.items()}}
+    alloc = {k: v["rows"] for k, v in alloc.items()}
     progress("kernel profiles")
     n_vmap = 1000 if quick else 100_000
     vm = [vmap_row(name, lim, n_vmap, dt, 2 if quick else 5) for name, lim in lims.items()

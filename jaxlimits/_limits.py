@@ -294,12 +294,12 @@ def _project_quadrants(point: Array, radii22: Array, reciprocals: bool = False) 
     ``reciprocals``: the inside tests multiply by ``1 / radii22`` (see :func:`_project_parts`).
     """
     p = [point[..., i] for i in range(2)]
-    r = [jnp.where(pi >= 0, radii22[..., i, 1], radii22[..., i, 0]) for i, pi in enumerate(p)]
-    inv = None
-    if reciprocals:  # per limit, not per rotation (see _project_parts)
-        inv22 = 1 / radii22
-        inv = [jnp.where(pi >= 0, inv22[..., i, 1], inv22[..., i, 0]) for i, pi in enumerate(p)]
-    c, _ = _project_parts(p, r, None, default_steps(2, point.dtype), inv)
+
+    def by_quadrant(x22):  # per component, the half-axis value on the point's side
+        return [jnp.where(pi >= 0, x22[..., i, 1], x22[..., i, 0]) for i, pi in enumerate(p)]
+
+    inv = by_quadrant(1 / radii22) if reciprocals else None  # per limit, not per rotation
+    c, _ = _project_parts(p, by_quadrant(radii22), None, default_steps(2, point.dtype), inv)
     return jnp.stack(c, axis=-1)
 
 
