@@ -285,21 +285,16 @@ def _nan_where_invalid(qn: Array, out: Array) -> Array:
     return jnp.where(jnp.isnan(qn[..., :1]), jnp.nan, out)
 
 
-def _project_quadrants(point: Array, radii22: Array, reciprocals: bool = False) -> Array:
+def _project_quadrants(point: Array, radii22: Array) -> Array:
     """Closest point of the convex set made of four quarter-ellipses (radii per half-axis).
 
     For a point in one quadrant the closest point is that quadrant's ellipse's, since the
     neighbouring quarters lie on the inner side of its tangent there (the pieces meet with
     matching tangents on the axes). ``radii22 (..., 2, 2)``: [axis][negative, positive].
-    ``reciprocals``: the inside tests multiply by ``1 / radii22`` (see :func:`_project_parts`).
     """
     p = [point[..., i] for i in range(2)]
-
-    def by_quadrant(x22):  # per component, the half-axis value on the point's side
-        return [jnp.where(pi >= 0, x22[..., i, 1], x22[..., i, 0]) for i, pi in enumerate(p)]
-
-    inv = by_quadrant(1 / radii22) if reciprocals else None  # per limit, not per rotation
-    c, _ = _project_parts(p, by_quadrant(radii22), None, default_steps(2, point.dtype), inv)
+    r = [jnp.where(pi >= 0, radii22[..., i, 1], radii22[..., i, 0]) for i, pi in enumerate(p)]
+    c, _ = _project_parts(p, r, None, default_steps(2, point.dtype))
     return jnp.stack(c, axis=-1)
 
 
@@ -702,14 +697,7 @@ class SwingTwist(_SwingTwistBase):
         return cls(deg(twist), deg(swing), **kwargs)
 
     def _project_swing(self, u):
-        # The inside tests by reciprocals: two stored arrays fewer, so at 10^6 float32 rotations
-        # the qvec clamp's XLA temporaries are 30.5 MB instead of 38.1, under glibc's 32 MB mmap
-        # threshold, and reused between calls instead of mapped and faulted in afresh (A/B, one
-        # process, default allocator, four runs: clamp 44-50 -> 28-44 ns swing_twist, 46.7 -> 33.1
-        # twist_swing; mrp and expmap (42.0 -> 34.3 MB) within noise at 262144 and 10^6; outputs
-        # within 2.4e-7 where a point's inside test rounds the other way). EllipticCylinder,
-        # tried the same way, got slower (clamp+VJP 443 -> 543 ns).
-        return _project_quadrants(u, _SPACE_RADIUS[self.space](self.swing.astype(u.dtype)), reciprocals=True)
+        return _project_quadrants(u, _SPACE_RADIUS[self.space](self.swing.astype(u.dtype)))
 
 
 # ----------------------------------------------------------------------------- volume limits

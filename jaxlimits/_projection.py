@@ -196,23 +196,14 @@ def _outside_jvp(n_steps, primals, tangents):
     return (c, t), (dc, dt)
 
 
-def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: int,
-                   inv_r: list[Array] | None = None) -> tuple[list[Array], Array]:
+def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> tuple[list[Array], Array]:
     """The projection on component lists (``p_i``, ``r_i`` broadcast-compatible, same dtype).
 
     Everything stays per component: on XLA's CPU backend a select or broadcast over a stacked
     ``(..., n)`` array, sliced again later, keeps the pieces from fusing (each fusion then
     recomputes the prologue per column).
-
-    ``inv_r``: the reciprocals ``1 / r_i``, where the caller gets them without a divide per
-    point (a select between per-limit constants): the inside tests then multiply, and XLA
-    recomputes the products in each fusion that reads them, where each ``p_i / r_i`` was
-    stored as an array of its own.
     """
-    def ratio(x, i):  # x / r_i, or x · (1/r_i) with the caller's reciprocals
-        return _shared(x / r[i]) if inv_r is None else x * inv_r[i]
-
-    s0 = sum(ratio(pi, i) ** 2 for i, pi in enumerate(p))
+    s0 = sum(_shared(pi / ri) ** 2 for pi, ri in zip(p, r))
     outside = ~(s0 <= 1)  # NaN input goes through the solver and comes out NaN
     # Double where: the solver and its tangent only ever see outside points.
     ps = tuple(jnp.where(outside, pi, 2 * ri) for pi, ri in zip(p, r))
@@ -221,7 +212,7 @@ def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: in
     c, t = _outside(ps, tuple(r), t0, n_steps)
     # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
     # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
-    sc = sum(ratio(ci, i) ** 2 for i, ci in enumerate(c))
+    sc = sum(_shared(ci / ri) ** 2 for ci, ri in zip(c, r))
     fix = jax.lax.stop_gradient(jnp.where(sc > 1, _shared(_rsqrt(jnp.where(sc > 1, sc, 1))), 1))
     valid = functools.reduce(jnp.logical_and, [ri > 0 for ri in r])
     c = [jnp.where(valid, jnp.where(outside, ci * fix, pi), jnp.nan) for ci, pi in zip(c, p)]
