@@ -16,8 +16,9 @@ of the transforms, one per non-empty subset I of the axes,
 (Ψ_all = S^(−1/2) − 1 with S = Σ A_i; Ψ_{i} is linear in t when only axis i carries weight), each
 valid where its square roots are. The iteration starts at the lower bound
 lo = max(0, max_i(r_i|p_i| − r_i²)) <= t*, so every step is taken from the left and stays left of
-the root: no clipping, and nothing but t changes from step to step. (At lo, S >= 1, so Ψ_all is
-always valid and the first step is never 0.) Steps to the rounding floor on the hard sets
+the root, and nothing but t changes from step to step (each step is floored at 0, which only
+acts on points inside, see below). At lo, S >= 1 for a point outside, so Ψ_all is valid there
+and the first step is never 0. Steps to the rounding floor on the hard sets
 (bench_projection, 1.25·10^6 points), float32 / float64: 2D 6 / 7, 3D 8 / 9, against 6 / 8 and
 9 / 10 step evaluations for the earlier start (a first step from hi = |r ∘ p|, every step
 clipped to [lo, hi]). The warm start (``t0``) may lie right of the root, where a step can land
@@ -32,7 +33,11 @@ Gradients: ``(c, t*)`` has a ``custom_jvp`` from the implicit function theorem,
 overflows for points 1e19 radii away in float32); it is linear in the tangents, so JAX
 transposes it for reverse mode. Both modes work w.r.t. the point and the radii, and nothing is
 differentiated through the iterations. Inside points (``Σ (p_i/r_i)² <= 1``) are returned
-unchanged (Jacobian I); the solver sees a dummy outside point for them (double where).
+unchanged (Jacobian I). They go through the same iteration: from lo = 0, right of their root
+t* <= 0, every step is <= 0 and the floor keeps t at 0, so "inside" is read off the solver's t
+(stored once) rather than from a per-point test that XLA re-evaluates, and may round
+differently, in each fusion that reads it. The tangent's one reciprocal that vanishes there
+(at p = 0) is taken of 1 instead (double where).
 """
 
 from __future__ import annotations
@@ -159,15 +164,20 @@ def _solve_loop(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int)
     if t0 is None:
         # From lo, t is the only loop state that changes: in 2D the loop carries t and 4 hoisted
         # arrays (r_i², r_i|p_i|), where the clipped form also carried lo and hi.
-        return jax.lax.fori_loop(0, n_steps, lambda _, t: _step(t, pa, r), _cold_start(pa, r))
+        # An inside point starts at lo = 0, right of (or at) the root t* <= 0, where every step
+        # is <= 0 (each transform is concave and increasing, with the same root): t stays 0.
+        return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.maximum(_step(t, pa, r), 0), _cold_start(pa, r))
     lo, hi = _bounds(pa, r)
-    t = jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi)
+    # Inside points start at 0 (a previous frame's t would move them); a close call either way
+    # is a point at the boundary, where t* = 0 to rounding.
+    inside = sum((pi / ri) ** 2 for pi, ri in zip(pa, r)) <= 1
+    t = jnp.where(inside, 0, jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi))
     return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.clip(_step(t, pa, r), lo, hi), t)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
 def _outside(p: tuple, r: tuple, t0: Array | None, n_steps: int) -> tuple[tuple, Array]:
-    """(c, t*) for points outside; c_i = r_i² p_i / (r_i² + t*)."""
+    """(c, t*), c_i = r_i² p_i / (r_i² + t*); t* = 0 for points inside."""
     t = _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
     return tuple(ri * ri * pi * _shared(1 / (ri * ri + t)) for ri, pi in zip(r, p)), t
 
@@ -189,7 +199,10 @@ def _outside_jvp(n_steps, primals, tangents):
     rho = [ri * pi * ki for ri, pi, ki in zip(r, p, inv)]
     drho = [(dri * pi + ri * dpi - 2 * rhoi * ri * dri) * ki
             for ri, pi, ki, rhoi, dpi, dri in zip(r, p, inv, rho, dp, dr)]
-    inv_w = _shared(1 / sum(a * a * ki for a, ki in zip(rho, inv)))
+    # Σ ρ_i²/(r_i² + t) is 0 only for p = 0, an inside point, whose result is p itself (the
+    # cotangent reaching this branch there is 0; the 1 keeps it finite).
+    w = sum(a * a * ki for a, ki in zip(rho, inv))
+    inv_w = _shared(1 / jnp.where(w > 0, w, 1))
     dt = sum(a * b for a, b in zip(rho, drho)) * inv_w
     dc = tuple((ri * ri * dpi + 2 * ri * pi * dri - ci * (dt + 2 * ri * dri)) * ki
                for ri, pi, ki, ci, dpi, dri in zip(r, p, inv, c, dp, dr))
@@ -202,21 +215,27 @@ def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: in
     Everything stays per component: on XLA's CPU backend a select or broadcast over a stacked
     ``(..., n)`` array, sliced again later, keeps the pieces from fusing (each fusion then
     recomputes the prologue per column).
+
+    Every point goes through the solver, which keeps t at 0 for a point inside (see
+    :func:`_solve_loop`), so "inside" is read off the solver's t, a value XLA stores once.
+    There is no per-point inside test that XLA would re-evaluate in each fusion reading it:
+    such copies can round differently (LLVM contracts ``a·a + b·b`` into an FMA in some fusions,
+    not others), and the former stand-in point for inside points (2r, chosen by one copy, undone
+    by another) sent points within an ulp of the boundary to the stand-in's closest point (clamp
+    moved clamped rotations by up to 85°; tests/test_fusion_consistency.py).
     """
-    s0 = sum(_shared(pi / ri) ** 2 for pi, ri in zip(p, r))
-    outside = ~(s0 <= 1)  # NaN input goes through the solver and comes out NaN
-    # Double where: the solver and its tangent only ever see outside points.
-    ps = tuple(jnp.where(outside, pi, 2 * ri) for pi, ri in zip(p, r))
     if t0 is not None:
         t0 = jax.lax.stop_gradient(t0)
-    c, t = _outside(ps, tuple(r), t0, n_steps)
+    c, t = _outside(tuple(p), tuple(r), t0, n_steps)
     # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
     # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
+    # Where both tests are close calls the two branches agree to an ulp (t = 0: c = p).
     sc = sum(_shared(ci / ri) ** 2 for ci, ri in zip(c, r))
+    moved = ~(t <= 0) | (sc > 1)  # t is NaN for a non-finite point: c (NaN) is taken
     fix = jax.lax.stop_gradient(jnp.where(sc > 1, _shared(_rsqrt(jnp.where(sc > 1, sc, 1))), 1))
     valid = functools.reduce(jnp.logical_and, [ri > 0 for ri in r])
-    c = [jnp.where(valid, jnp.where(outside, ci * fix, pi), jnp.nan) for ci, pi in zip(c, p)]
-    t = jnp.where(outside & valid, t, jnp.where(valid, 0, jnp.nan))
+    c = [jnp.where(valid, jnp.where(moved, ci * fix, pi), jnp.nan) for ci, pi in zip(c, p)]
+    t = jnp.where(valid, jnp.where(t <= 0, 0, t), jnp.nan)  # no tangent at inside points
     return c, t
 
 
@@ -310,8 +329,8 @@ def projection_stats(
     n = shape[-1]
     p = [point[..., i] for i in range(n)]
     r = [radii[..., i] for i in range(n)]
-    outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1
-    pa = [jnp.abs(jnp.where(outside, pi, 2 * ri)) for pi, ri in zip(p, r)]
+    outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1  # only counts steps: see _project_parts
+    pa = [jnp.abs(pi) for pi in p]
     t0 = _cold_start(pa, r)
     eps = jnp.finfo(point.dtype).eps
     dmin = functools.reduce(jnp.minimum, [ri * ri for ri in r])
@@ -322,7 +341,7 @@ def projection_stats(
 
     def body(state):
         t, steps, k, done = state
-        tn = _step(t, pa, r)
+        tn = jnp.maximum(_step(t, pa, r), 0)
         # The iteration is monotone from the left, so a step that does not increase t by more
         # than rounding noise (16 eps (min r² + t), measured) has converged.
         moved = (tn - t) > 16 * eps * (dmin + t)
@@ -333,8 +352,8 @@ def projection_stats(
     init = (t0, jnp.zeros(t0.shape, jnp.int32), 0, ~outside)
     t, steps, _, _ = jax.lax.while_loop(cond, body, init)
     # A step that moved counts; the final step that did not move does not.
-    c = jnp.stack([jnp.where(outside, ri * ri * pi / (ri * ri + t), pi) for ri, pi in zip(r, p)], -1)
-    return c, jnp.where(outside, t, 0), steps
+    c = jnp.stack([jnp.where(t <= 0, pi, ri * ri * pi / (ri * ri + t)) for ri, pi in zip(r, p)], -1)
+    return c, t, steps
 
 
 def project_optimistix(point: ArrayLike, radii: ArrayLike, *, rtol=None, atol=None, max_steps=256):
