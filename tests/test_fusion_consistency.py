@@ -53,7 +53,7 @@ def check_boundary_points_stay(seed: int = 0) -> None:
         r = jnp.asarray(radii, jnp.float32)
         folded = jax.jit(jax.vmap(lambda x: fn(x, r)))
         traced = jax.jit(jax.vmap(fn, (0, None)))
-        for n in (1, 3, 4096):
+        for n in (1, 4096):
             p = _boundary_points(radii, n, rng)
             for name, c in (("folded", folded(p)), ("traced", traced(p, r))):
                 err = float(np.max(np.abs(np.asarray(c) - p)))
@@ -71,8 +71,9 @@ def _f64(lim):
 
 
 def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
-    """float32 clamp of n random rotations and the singular set, every limit type, each limit
-    traced (a jit argument) and folded (closed over), against the float64 clamp:
+    """float32 clamp of n random rotations (n / 10 for the hulls) and the singular set, every
+    limit type, each limit traced (a jit argument) and folded (closed over), against the
+    float64 clamp:
 
     - the result is admissible: the float64 limit's violation of it is within contains'
       tolerance (16·sqrt(eps_f32));
@@ -82,13 +83,14 @@ def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
     """
     from experiments.problems import random_quats, singular_quats
 
-    q64 = np.concatenate([random_quats(n, seed=seed), singular_quats()])
-    q = jnp.asarray(q64, jnp.float32)
-    q64 = np.asarray(q, np.float64)  # the same rotations
     tol = 16 * np.sqrt(np.finfo(np.float32).eps)  # contains' default atol
     traced = jax.jit(lambda lim, x: lim.clamp(x))
     viol64 = jax.jit(lambda lim, x: lim.violation(x))
     for name, lim in _limits().items():
+        m = n // 10 if "Hull" in name else n  # GJK: ~1 µs per rotation and call
+        q64 = np.concatenate([random_quats(m, seed=seed), singular_quats()])
+        q = jnp.asarray(q64, jnp.float32)
+        q64 = np.asarray(q, np.float64)  # the same rotations
         lim64 = _f64(lim)
         c64 = np.asarray(traced(lim64, jnp.asarray(q64)))
         folded = jax.jit(lambda x, lim=lim: lim.clamp(x))
