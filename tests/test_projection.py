@@ -193,6 +193,33 @@ def test_warm_start_in_scan_tracks_cold_solution():
     assert float(jnp.sum((c / r) ** 2)) <= 1 + 1e-15
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_inside_points_unchanged_at_any_step_count(dim, dtype):
+    # Inside points (centre, axes, random, an ulp inside the boundary) come back exactly, with
+    # t = 0 and the identity Jacobian, cold or warm from any previous t (0, 100, inf, NaN),
+    # with 0 to 3 steps.
+    rng = np.random.default_rng(7)
+    r = np.array([0.9, 0.3, 0.05][:dim], dtype)
+    d = rng.normal(size=(200, dim))
+    d /= np.sqrt(np.sum((d / r) ** 2, -1, keepdims=True))
+    p = d * rng.uniform(0, 1, (200, 1)) ** 0.5
+    p[:dim] = np.diag(r) * (1 - 4 * np.finfo(dtype).eps)
+    p[dim] = 0
+    p[dim + 1:dim + 11] = d[:10] * (1 - 2 * np.finfo(dtype).eps)
+    p = jnp.asarray(p, dtype)
+    r = jnp.asarray(r)
+    cold = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
+    warm = jl.project_ellipse_warm if dim == 2 else jl.project_ellipsoid_warm
+    for n_steps in (0, 1, 3):
+        np.testing.assert_array_equal(np.asarray(cold(p, r, n_steps=n_steps)), np.asarray(p))
+        for t_prev in (0.0, 100.0, np.inf, np.nan):
+            c, t = warm(p, r, jnp.full(p.shape[:1], t_prev, dtype), n_steps=n_steps)
+            np.testing.assert_array_equal(np.asarray(c), np.asarray(p))
+            np.testing.assert_array_equal(np.asarray(t), 0)
+    jac = jax.vmap(jax.jacrev(lambda x: cold(x, r)))(p)
+    np.testing.assert_array_equal(np.asarray(jac), np.broadcast_to(np.eye(dim, dtype=dtype), jac.shape))
+
+
 def test_projection_stats_reports_counts():
     p, r = hard_set(2000, 2, seed=4)
     c, t, steps = jax.jit(jl.projection_stats)(jnp.asarray(p), jnp.asarray(r))
