@@ -22,6 +22,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from helpers import random_quats, singular_quats
 
 import jaxlimits as jl
 
@@ -60,16 +61,6 @@ def check_boundary_points_stay(seed: int = 0) -> None:
                 assert err <= 1e-6 * radii.max(), (fn.__name__, radii, n, name, err)
 
 
-def _limits() -> dict[str, jl.JointLimit]:
-    from experiments.bench import limits  # the demo's shoulder ranges, every limit type
-
-    return limits()
-
-
-def _f64(lim):
-    return jax.tree_util.tree_map(lambda a: a.astype(jnp.float64) if isinstance(a, jax.Array) else a, lim)
-
-
 def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
     """float32 clamp of n random rotations (n / 10 for the hulls) and the singular set, every
     limit type, each limit traced (a jit argument) and folded (closed over), against the
@@ -81,24 +72,23 @@ def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
       tie, e.g. the twist midway between its limits, either answer is right);
     - clamping it again moves it by no more than that (idempotence).
     """
-    from experiments.problems import random_quats, singular_quats
+    from experiments.bench import limits  # the demo's shoulder ranges, every limit type
 
     tol = 16 * np.sqrt(np.finfo(np.float32).eps)  # contains' default atol
     traced = jax.jit(lambda lim, x: lim.clamp(x))
     viol64 = jax.jit(lambda lim, x: lim.violation(x))
-    for name, lim in _limits().items():
+    for name, lim in limits().items():  # float64 numbers (x64 on): lim.clamp follows q's dtype
         m = n // 10 if "Hull" in name else n  # GJK: ~1 µs per rotation and call
         q64 = np.concatenate([random_quats(m, seed=seed), singular_quats()])
         q = jnp.asarray(q64, jnp.float32)
         q64 = np.asarray(q, np.float64)  # the same rotations
-        lim64 = _f64(lim)
-        c64 = np.asarray(traced(lim64, jnp.asarray(q64)))
+        c64 = np.asarray(traced(lim, jnp.asarray(q64)))
         folded = jax.jit(lambda x, lim=lim: lim.clamp(x))
         for how, clamp in (("traced", lambda x: traced(lim, x)), ("folded", folded)):
             c = clamp(q)
             assert np.all(np.isfinite(np.asarray(c))), (name, how)
             c_64 = jnp.asarray(np.asarray(c, np.float64))
-            outside = np.asarray(viol64(lim64, c_64))
+            outside = np.asarray(viol64(lim, c_64))
             farther = _angle(q64, c) - _angle(q64, c64)
             moved = _angle(c, clamp(c))
             for what, err in (("violation", outside), ("farther than f64", farther), ("re-clamp", moved)):
@@ -116,7 +106,7 @@ def test_at_default_optimization_level():
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f]
     env["XLA_FLAGS"] = " ".join(flags + ["--xla_backend_optimization_level=2"])
     root = Path(__file__).resolve().parents[1]
-    env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([str(root)] + [x for x in [env.get("PYTHONPATH")] if x])
     out = subprocess.run([sys.executable, __file__], env=env, cwd=root, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
