@@ -23,7 +23,6 @@ from ._quaternion import (
     _eps,
     _jit_when_eager,
     _quat,
-    _rsqrt,
     _shared,
     _sum_last,
     quat_conj,
@@ -58,7 +57,16 @@ def _comp(q, m: int) -> Array:
 
 def _twist_parts(q, axis: int | Array) -> tuple[Array, Array, Array, Array, Array]:
     """(tw, tp, n, inv, sing): the normalized twist (tw, tp) about the axis, n = |(w, v·a)|,
-    inv = 1/n (1 on the singular set). ``q`` may be a tuple of components (int axis only)."""
+    inv = 1/n (0 on the singular set). ``q`` may be a tuple of components (int axis only).
+
+    The singular test is taken once, inside the divide that makes inv, and read back as
+    ``inv == 0`` by everything downstream. As a test of n2 in each fusion that reads it, XLA's
+    CPU backend re-evaluated n2 per fusion, and LLVM contracts ``w·w + p·p`` into an FMA in
+    some fusions and not in others: for n within an ulp of eps one fusion took the singular
+    branch (swing = q) and another the regular one, and ``twist_swing`` returned a swing of
+    norm ~1e-7 (SwingTwist mrp / expmap clamps likewise, 7 of 20000 such rotations). The
+    divide is stored once (XLA does not copy an expensive op into several fusions).
+    """
     w = _comp(q, 0)
     p = _comp(q, 1 + axis) if isinstance(axis, int) else _sum_last(q[..., 1:] * axis)
     n2 = w * w + p * p
@@ -66,9 +74,12 @@ def _twist_parts(q, axis: int | Array) -> tuple[Array, Array, Array, Array, Arra
     sing = n2 <= eps * eps
     n2 = jnp.where(sing, 1, n2)
     n = jnp.sqrt(n2)
-    inv = _shared(_rsqrt(n2))  # not 1/n: XLA turns that into a (slow, scalar) rsqrt call
+    # sqrt(n2) / n2, not 1/n: XLA turns that into a (slow, scalar) rsqrt call; / inf on the
+    # singular set, where inv is then exactly 0 (1/n >= 1 elsewhere, as n <= |q| = 1).
+    inv = _shared(n / jnp.where(sing, jnp.inf, n2))
+    sing = inv == 0
     tw = jnp.where(sing, 1, w * inv)
-    tp = jnp.where(sing, 0, p * inv)
+    tp = p * inv
     return tw, tp, n, inv, sing
 
 

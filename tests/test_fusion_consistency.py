@@ -5,7 +5,8 @@ contract ``a·a + b·b`` into an FMA in one fusion and not in another, so two co
 expression can round differently. A branch decided by such a value must therefore be continuous
 where the copies can disagree. (A stand-in point for "inside" points, chosen in one fusion and
 undone in another, sent boundary points to the closest point of the stand-in: clamp moved
-clamped rotations by up to 85°.)
+clamped rotations by up to 85°. The swing-twist guard, tested per fusion, made twist_swing
+return a swing of norm ~1e-7 for rotations with |(w, v_axis)| within an ulp of eps.)
 
 The contraction happens only in optimized code, and the suite compiles at -O0 (conftest), so
 these checks also run once in a fresh process at XLA's default optimization level. Run as a
@@ -96,8 +97,57 @@ def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
                 assert err[i] <= tol, (name, how, what, float(np.degrees(err[i])), q64[i].tolist())
 
 
+def _near_twist_guard(m: int, axis: int, dtype, rng) -> np.ndarray:
+    """Unit rotations (rounded to dtype) with |(w, v_axis)| within a few ulps of eps, the
+    swing-twist decomposition's singular-set guard, at random twist and swing directions."""
+    eps = float(np.finfo(dtype).eps)
+    n = eps * (1 + rng.integers(-4, 5, m) * eps)
+    phi, psi = rng.uniform(0, 2 * np.pi, (2, m))
+    j, k = (axis + 1) % 3, (axis + 2) % 3
+    q = np.zeros((m, 4))
+    q[:, 0], q[:, 1 + axis] = n * np.cos(phi), n * np.sin(phi)
+    q[:, 1 + j], q[:, 1 + k] = np.sqrt(1 - n * n) * np.cos(psi), np.sqrt(1 - n * n) * np.sin(psi)
+    return q.astype(dtype)
+
+
+def check_twist_guard(m: int = 8192, seed: int = 0) -> None:
+    """Rotations at the swing-twist guard (|(w, v_axis)| = eps to a few ulps, where one side takes
+    twist = identity): swing_twist / twist_swing give unit parts that recompose to q, for each
+    named axis and dtype, and every swing-twist limit's float32 clamp of them is a unit
+    quaternion that clamping leaves in place (the guard decided once, not per fusion)."""
+    from experiments.bench import limits
+
+    rng = np.random.default_rng(seed)
+    for dtype in (np.float32, np.float64):
+        eps = float(np.finfo(dtype).eps)
+        for axis in range(3):
+            q = jnp.asarray(_near_twist_guard(m, axis, dtype, rng))
+            for fn in (jl.swing_twist, jl.twist_swing):
+                a, b = jax.jit(lambda x, fn=fn, axis=axis: fn(x, "xyz"[axis]))(q)
+                for what, x in (("first", a), ("second", b)):
+                    err = float(np.max(np.abs(np.linalg.norm(np.asarray(x, np.float64), axis=-1) - 1)))
+                    assert err <= 16 * eps, (fn.__name__, np.dtype(dtype).name, axis, what, err)
+                back = np.abs(np.sum(np.asarray(jl.quat_mul(a, b), np.float64) * np.asarray(q, np.float64), -1))
+                assert float(np.max(1 - back)) <= 16 * eps, (fn.__name__, np.dtype(dtype).name, axis)
+    tol = 16 * np.sqrt(np.finfo(np.float32).eps)
+    q = jnp.asarray(np.concatenate([_near_twist_guard(m, a, np.float32, rng) for a in range(3)]))
+    traced = jax.jit(lambda lim, x: lim.clamp(x))
+    for name, lim in limits().items():
+        if not isinstance(lim, (jl.SwingTwist, jl.SwingHull, jl.Hinge)):
+            continue
+        qq = q[: m // 4] if "Hull" in name else q
+        folded = jax.jit(lambda x, lim=lim: lim.clamp(x))
+        for how, clamp in (("traced", lambda x, lim=lim: traced(lim, x)), ("folded", folded)):
+            c = clamp(qq)
+            norm = float(np.max(np.abs(np.linalg.norm(np.asarray(c, np.float64), axis=-1) - 1)))
+            assert norm <= 1e-5, (name, how, "norm", norm)
+            moved = float(np.max(_angle(c, clamp(c))))
+            assert moved <= tol, (name, how, "re-clamp", float(np.degrees(moved)))
+
+
 def test_boundary_points_stay():
     check_boundary_points_stay()
+
 
 
 def test_at_default_optimization_level():
@@ -116,5 +166,6 @@ def test_at_default_optimization_level():
 if __name__ == "__main__":
     jax.config.update("jax_enable_x64", True)
     check_boundary_points_stay()
+    check_twist_guard()
     check_clamp()
     print("ok")
