@@ -58,6 +58,7 @@ from ._quaternion import (
     _quat,
     _rsqrt,
     _shared,
+    _sign_where,
     _stacked,
     _stored,
     _sum_last,
@@ -642,7 +643,7 @@ class _SwingTwistBase(JointLimit):
         # component cotangents, element by element (A/B at 262144 f32: clamp+VJP 136 -> 108 ns;
         # qvec and mrp unchanged)
         s = tuple(_stored_tangent(x) for x in s)
-        tw_sign = jnp.where(tw < 0, -1, 1).astype(dtype)  # q canonical => tw >= 0; keep safe
+        tw_sign = _sign_where(tw < 0, dtype)  # q canonical => tw >= 0; keep safe
         tl = self.twist.astype(dtype)
         twist = [None] * 4
         twist[0], twist[1 + axis] = clamp_half_angle(tw * tw_sign, tp * tw_sign, tl[..., 0], tl[..., 1])

@@ -281,15 +281,23 @@ def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
     return jnp.where(ok, out, jnp.nan)
 
 
+def _sign_where(neg: Array, dtype) -> Array:
+    """-1 where ``neg``, else +1, selected in ``dtype`` itself.
+
+    Not ``jnp.where(neg, -1, 1).astype(dtype)``: with x64 enabled those Python ints make an
+    int64 array, and AVX2 has no int64 -> float conversion, so LLVM converts it element by
+    element in scalar code, in every fusion that reads the sign."""
+    return jnp.where(neg, jnp.asarray(-1, dtype), jnp.asarray(1, dtype))
+
+
 def _canonical_sign(q: Array) -> Array:
     """+1 or -1 so that ``sign * q`` has w > 0, or, where w == 0, the first nonzero of
     (x, y, z) positive. This makes ``canonical(q) == canonical(-q)`` exactly, also at w = 0."""
     w, x, y, z = (q[..., i] for i in range(4))
-    s = jnp.where(z < 0, -1, 1)
-    s = jnp.where(y != 0, jnp.where(y < 0, -1, 1), s)
-    s = jnp.where(x != 0, jnp.where(x < 0, -1, 1), s)
-    s = jnp.where(w != 0, jnp.where(w < 0, -1, 1), s)
-    return s.astype(q.dtype)
+    s = _sign_where(z < 0, q.dtype)
+    s = jnp.where(y != 0, _sign_where(y < 0, q.dtype), s)
+    s = jnp.where(x != 0, _sign_where(x < 0, q.dtype), s)
+    return jnp.where(w != 0, _sign_where(w < 0, q.dtype), s)
 
 
 def _lead_sign(q: Array) -> Array:
@@ -299,7 +307,7 @@ def _lead_sign(q: Array) -> Array:
     same form made Hinge's clamp 6.5 -> 11.1 ns (A/B, 262144 rotations)."""
     w, x, y, z = (q[..., i] for i in range(4))
     lead = jnp.where(w != 0, w, jnp.where(x != 0, x, jnp.where(y != 0, y, z)))
-    return jnp.where(lead < 0, -1, 1).astype(q.dtype)
+    return _sign_where(lead < 0, q.dtype)
 
 
 @_jit_when_eager()
