@@ -59,25 +59,26 @@ def _twist_parts(q, axis: int | Array) -> tuple[Array, Array, Array, Array, Arra
     """(tw, tp, n, inv, sing): the normalized twist (tw, tp) about the axis, n = |(w, v·a)|,
     inv = 1/n (0 on the singular set). ``q`` may be a tuple of components (int axis only).
 
-    The singular test is taken once, inside the divide that makes inv, and read back as
-    ``inv == 0`` by everything downstream. As a test of n2 in each fusion that reads it, XLA's
-    CPU backend re-evaluated n2 per fusion, and LLVM contracts ``w·w + p·p`` into an FMA in
-    some fusions and not in others: for n within an ulp of eps one fusion took the singular
-    branch (swing = q) and another the regular one, and ``twist_swing`` returned a swing of
-    norm ~1e-7 (SwingTwist mrp / expmap clamps likewise, 7 of 20000 such rotations). The
-    divide is stored once (XLA does not copy an expensive op into several fusions).
+    The singular test is taken once, in z = (inf on the singular set, else n2), and everything
+    downstream reads it back from inv = sqrt(z)/z (exactly 0 there; 1/n >= 1 elsewhere, as
+    n <= |q| = 1) as ``inv == 0``, and takes n as n2·inv. As a test of n2 in each fusion that
+    reads it, XLA's CPU backend re-evaluated n2 per fusion, and LLVM contracts ``w·w + p·p``
+    into an FMA in some fusions and not in others: for n within an ulp of eps one fusion took
+    the singular branch (swing = q) and another the regular one, and ``twist_swing`` returned
+    a swing of norm ~1e-7 (SwingTwist mrp / expmap clamps likewise, 7 of 20000 such rotations;
+    tests/test_fusion_consistency.py). A divide is not copied into several fusions by XLA, and
+    its numerator and denominator read the same z; n2 itself may still round differently per
+    fusion, which only moves values by an ulp.
     """
     w = _comp(q, 0)
     p = _comp(q, 1 + axis) if isinstance(axis, int) else _sum_last(q[..., 1:] * axis)
     n2 = w * w + p * p
     eps = _eps(w.dtype)
-    sing = n2 <= eps * eps
-    n2 = jnp.where(sing, 1, n2)
-    n = jnp.sqrt(n2)
-    # sqrt(n2) / n2, not 1/n: XLA turns that into a (slow, scalar) rsqrt call; / inf on the
-    # singular set, where inv is then exactly 0 (1/n >= 1 elsewhere, as n <= |q| = 1).
-    inv = _shared(n / jnp.where(sing, jnp.inf, n2))
+    z = jnp.where(n2 <= eps * eps, jnp.inf, n2)
+    # sqrt(z) / z, not 1/sqrt: XLA turns that into a (slow, scalar) rsqrt call
+    inv = _shared(jnp.sqrt(jnp.where(z < jnp.inf, z, 1)) / z)
     sing = inv == 0
+    n = n2 * inv
     tw = jnp.where(sing, 1, w * inv)
     tp = p * inv
     return tw, tp, n, inv, sing
