@@ -85,6 +85,12 @@ def _lower(pa: list[Array], r: list[Array]) -> Array:
     return jnp.maximum(functools.reduce(jnp.maximum, [ri * pi - ri * ri for ri, pi in zip(r, pa)]), 0)
 
 
+def _inside(p: list[Array], r: list[Array]) -> Array:
+    """``Σ (p_i/r_i)² <= 1`` (False for NaN). Not for the result's branches, which read the
+    solver's t instead (see :func:`_project_parts`); only to start or count the iteration."""
+    return sum((pi / ri) ** 2 for pi, ri in zip(p, r)) <= 1
+
+
 def _cold_start(pa: list[Array], r: list[Array]) -> Array:
     """Where the cold iteration starts: lo, or NaN where lo is infinite (a non-finite or
     overflowing r_i|p_i|), so that every component of c comes out NaN."""
@@ -170,8 +176,7 @@ def _solve_loop(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int)
     lo, hi = _bounds(pa, r)
     # Inside points start at 0 (a previous frame's t would move them); a close call either way
     # is a point at the boundary, where t* = 0 to rounding.
-    inside = sum((pi / ri) ** 2 for pi, ri in zip(pa, r)) <= 1
-    t = jnp.where(inside, 0, jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi))
+    t = jnp.where(_inside(pa, r), 0, jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi))
     return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.clip(_step(t, pa, r), lo, hi), t)
 
 
@@ -329,7 +334,7 @@ def projection_stats(
     n = shape[-1]
     p = [point[..., i] for i in range(n)]
     r = [radii[..., i] for i in range(n)]
-    outside = sum((pi / ri) ** 2 for pi, ri in zip(p, r)) > 1  # only counts steps: see _project_parts
+    outside = ~_inside(p, r)  # only counts steps: see _project_parts
     pa = [jnp.abs(pi) for pi in p]
     t0 = _cold_start(pa, r)
     eps = jnp.finfo(point.dtype).eps

@@ -149,7 +149,6 @@ def test_boundary_points_stay():
     check_boundary_points_stay()
 
 
-
 def test_at_default_optimization_level():
     """The same checks in a fresh process at XLA's default level (the code users run)."""
     env = dict(os.environ)
