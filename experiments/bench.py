@@ -37,7 +37,7 @@ All figures come from one run on one machine, side by side:
   written) against ``jit(clamp)`` on the (n, 4) batch, and the same for clamp+VJP, with the
   vmapped clamp's peak memory;
 - scaling: time vs batch size 1 .. 1e7 and vs the number of joints per call (a (n, J, 4) array,
-  one limit per joint by broadcasting).
+  one limit per joint by broadcasting, and one limit for all), and with a limit per rotation.
 
 Prints tables, writes experiments/results/bench.json and bench.png (log-log scaling).
 """
@@ -545,13 +545,26 @@ def scaling(sizes, joints, dtype=np.float32):
     n_rot = sizes[-2] if len(sizes) > 1 else sizes[0]
     for j in joints:
         rng = np.random.default_rng(j)
+        # swing as a pair of (J,) arrays: a (2, 2) array would be one asymmetric limit
         lim_j = jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, j), rng.uniform(0.1, 1.5, j)], -1),
-                              rng.uniform(0.2, 2.0, (j, 2)))
+                              tuple(rng.uniform(0.2, 2.0, (2, j))))
         q = _data(max(1, n_rot // j) * j, dtype).reshape(-1, j, 4)
-        jax.block_until_ready(clamp(lim_j, q))
-        t = best_time(clamp, lim_j, q, reps=_reps(q.shape[0] * j), warm=False)
+        jax.block_until_ready((clamp(lim_j, q), clamp(lim, q)))
         m = q.shape[0] * j
-        by_j.append({"joints": j, "rotations": m, "clamp_s": t, "ns_per_rotation": t / m * 1e9})
+        t = best_time(clamp, lim_j, q, reps=_reps(m), warm=False)
+        t1 = best_time(clamp, lim, q, reps=_reps(m), warm=False)
+        by_j.append({"joints": j, "rotations": m, "clamp_s": t, "ns_per_rotation": t / m * 1e9,
+                     "one_limit_ns_per_rotation": t1 / m * 1e9})
+    # a limit per rotation (as under vmap over limits and rotations): (m, 2) twist, (m, 2) swing
+    rng = np.random.default_rng(7)
+    lim_m = jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, n_rot), rng.uniform(0.1, 1.5, n_rot)], -1),
+                          tuple(rng.uniform(0.2, 2.0, (2, n_rot))))
+    q = _data(n_rot, dtype)
+    jax.block_until_ready(clamp(lim_m, q))
+    t = best_time(clamp, lim_m, q, reps=_reps(n_rot), warm=False)
+    one = next(r for r in by_n if r["n"] == n_rot)  # the same batch, one limit
+    by_j.append({"joints": "per rotation", "rotations": n_rot, "clamp_s": t, "ns_per_rotation": t / n_rot * 1e9,
+                 "one_limit_ns_per_rotation": one["clamp_s"] / n_rot * 1e9})
     return by_n, by_j
 
 
@@ -701,9 +714,11 @@ def main(argv=None):
     print("\nscaling, SwingTwist qvec float32: n, clamp ns/rot, floor ns/rot")
     for r in by_n:
         print(f"  {r['n']:>9} {r['clamp_s'] / r['n'] * 1e9:10.1f} {r['floor_s'] / r['n'] * 1e9:8.2f}")
-    print("joints per call (one limit per joint, broadcast): joints, rotations, ns/rot")
+    print("joints per call, (n/J, J, 4) array: joints, rotations, ns/rot with one limit per joint "
+          "(broadcast), with one limit for all; last row one limit per rotation")
     for r in by_j:
-        print(f"  {r['joints']:>4} {r['rotations']:>9} {r['ns_per_rotation']:8.1f}")
+        print(f"  {str(r['joints']):>12} {r['rotations']:>9} {r['ns_per_rotation']:8.1f} "
+              f"{r['one_limit_ns_per_rotation']:8.1f}")
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
            "dispatch_reference": dispatch, "small_loop_option": SMALL_LOOP_OPTION,
@@ -718,8 +733,11 @@ def main(argv=None):
         ax[0].set_xlabel("rotations per call")
         ax[0].set_ylabel("seconds per call")
         ax[0].legend()
-        js = [r["joints"] for r in by_j]
-        ax[1].semilogx(js, [r["ns_per_rotation"] for r in by_j], "o-")
+        rj = [r for r in by_j if isinstance(r["joints"], int)]
+        js = [r["joints"] for r in rj]
+        ax[1].semilogx(js, [r["ns_per_rotation"] for r in rj], "o-", label="a limit per joint")
+        ax[1].semilogx(js, [r["one_limit_ns_per_rotation"] for r in rj], "s--", label="one limit")
+        ax[1].legend()
         ax[1].set_xlabel("joints per call")
         ax[1].set_ylabel("ns per rotation")
         return fig

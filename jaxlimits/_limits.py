@@ -49,10 +49,10 @@ from ._maps import (
 )
 from ._projection import _project_parts, default_steps, project_ellipsoid
 from ._quaternion import (
-    _computed_once,
     _eps,
     _jit_when_eager,
     _lead_sign,
+    _limit_constant,
     _materialized,
     _mul_sparse,
     _quat,
@@ -334,9 +334,9 @@ def _space_to_swing(u: Array, axis: int, jk: tuple[int, int], space: str) -> lis
 
 
 _SPACE_RADIUS = {
-    "qvec": lambda a: _computed_once(jnp.sin(a / 2)),
+    "qvec": lambda a: _limit_constant(jnp.sin(a / 2)),
     "expmap": lambda a: a,
-    "mrp": lambda a: _computed_once(jnp.tan(a / 4)),
+    "mrp": lambda a: _limit_constant(jnp.tan(a / 4)),
 }
 
 
@@ -346,23 +346,36 @@ class JointLimit(eqx.Module):
     # Identity hash, so that ``jax.jit(limit.clamp)`` works (see the module docstring).
     __hash__ = object.__hash__
 
-    _degree_fields: ClassVar[tuple[str, ...]] = ()
+    # The array fields that may carry batch axes (one limit per joint), each with the number of
+    # its trailing axes that are one limit's (``twist (..., 2)``: 1); see ``_batched``.
+    _event_ndims: ClassVar[dict[str, int]] = {}
+    # whether ``_batched`` merges frames into a short joint axis (where measured faster)
+    _regroup: ClassVar[bool] = True
 
     def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
         raise NotImplementedError
 
-    @_jit_when_eager()
-    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
-        """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical."""
+    def _clamp_out(self, q: Array) -> Array:  # clamp of a (..., 4) q, any norm and sign
         qn = _prepare(q)
         return _canonical_output(qn, self._clamp(qn))
+
+    def _violation(self, q: Array) -> Array:
+        qn = _prepare(q)
+        v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
+        return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
+
+    @_jit_when_eager()
+    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
+        """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical.
+
+        q's batch axes broadcast with the limit's (a limit per joint ``(J,)`` against q
+        ``(frames, J, 4)``); the result has the broadcast batch shape."""
+        return _batched(self, type(self)._clamp_out, _quat(q), 1)
 
     @_jit_when_eager()
     def violation(self, q: ArrayLike) -> Float[Array, "*batch"]:
         """Rotation angle (radians) between q and ``clamp(q)``; 0 inside; finite gradients."""
-        qn = _prepare(q)
-        v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
-        return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
+        return _batched(self, type(self)._violation, _quat(q), 0)
 
     @_jit_when_eager()
     def contains(self, q: ArrayLike, atol: float | None = None) -> Bool[Array, "*batch"]:
@@ -374,6 +387,91 @@ class JointLimit(eqx.Module):
         """
         v = self.violation(q)
         return v <= (16 * math.sqrt(_eps(v.dtype)) if atol is None else atol)
+
+
+# Along a minor batch axis shorter than this XLA's CPU loops ran slowly (see _batched).
+_MINOR_MIN = 16
+
+
+def _batch_layout(b: tuple[int, ...], p: tuple[int, ...], regroup: bool = True):
+    """The layout ``_batched`` gives a batch ``b`` (q's and the limit's broadcast) where the
+    limit's numbers have batch shape ``p``: ``None`` (as it is), or ``(form, lead, k)``: ``b``
+    merged (a reshape, its order kept) into ``lead``, ``"flat"`` (one axis), ``"vr"`` (the
+    limit's axes, then those it is broadcast along) or ``"rv"`` (the reverse, the limit's
+    numbers repeated ``k`` times along the minor axis; ``k = 1`` unless ``regroup``)."""
+    n = len(b)
+    if n <= 1 or math.prod(b) == 0:
+        return None
+    p = (1,) * (n - len(p)) + tuple(p)
+    v_axes = [d for d in range(n) if b[d] > 1 and p[d] > 1]
+    r_axes = [d for d in range(n) if b[d] > 1 and p[d] == 1]
+    nv, nr = math.prod(b[d] for d in v_axes), math.prod(b[d] for d in r_axes)
+    if not v_axes or not r_axes:
+        return "flat", (nv * nr,), 1
+    if max(v_axes) < min(r_axes):
+        return "vr", (nv, nr), 1
+    if max(r_axes) < min(v_axes):
+        k0 = -(-_MINOR_MIN // nv)  # the fewest repeats that make the minor axis long enough
+        k = next((k for k in range(k0, 4 * k0 + 1) if nr % k == 0), 1) if regroup and nv < _MINOR_MIN else 1
+        return "rv", (nr // k, k * nv), k
+    return None  # interleaved
+
+
+def _batched(limit: JointLimit, fn, q: Array, out_ndim: int) -> Array:
+    """``fn(limit, q)`` (``(..., 4)`` -> ``(...)`` + ``out_ndim`` trailing axes) with the batch,
+    q's leading axes broadcast with the limit's, reshaped to at most two axes for XLA.
+
+    XLA's CPU backend emits a fusion as loops over its array's axes, vectorized along the minor
+    one; with a short minor axis (q ``(frames, J, 4)``, J = 4 or 8) most of the work ran in
+    short loops. SwingTwist qvec float32 clamp of 10^6 rotations, ns per rotation: one limit,
+    26 as ``(10^6, 4)``, 92–110 as ``(250000, 4, 4)``; one limit per joint, J = 4: 103–123.
+    The axes along which the limit's numbers vary (V, the joints) and those along which they
+    are broadcast (R, the frames) are each merged into one, axes of size 1 dropped (reshapes,
+    free): one group is one flat axis; for ``(R, V)`` with V < ``_MINOR_MIN``, k consecutive
+    frames are merged into the minor axis, ``(R/k, k·V)``, and the limit's numbers repeated
+    k times (computed on the small array; k the first divisor of R from ``ceil(16/V)`` to 4
+    times that, else none). A/B in one process, 10^6 float32, J = 4, clamp / clamp+VJP (q) ns
+    per rotation, as it was -> this: SwingTwist qvec 104–123 / 130–146 -> 50–54 / 126–130,
+    Ellipsoid 97–117 / 181–231 -> 71–78 / 173–196, SwingHull 238 / 391 -> 188 / 387, Hinge
+    23 / 29 -> 28 / 17–19 (the sum lower). EulerBox (108–125 / 231–252 -> 118–131 / 252–274)
+    and EllipticCylinder (148–167 / 415–489 -> 166–197 / 430–495) were slower this way, so
+    they keep the frames apart (``_regroup = False``); transposing q to ``(V, R)`` made those
+    two slower still (+30–45 ns). ``(V, R)`` and interleaved axes keep their order. Each
+    rotation's computation is the same in every layout.
+    """
+    ev = limit._event_ndims
+    arrs = {k: a for k in ev if (a := getattr(limit, k)) is not None}
+    batch_of = {k: a.shape[: a.ndim - ev[k]] for k, a in arrs.items()}
+    try:
+        p = jnp.broadcast_shapes(*batch_of.values()) if arrs else ()
+    except ValueError as e:
+        raise ValueError(f"{type(limit).__name__}: the batch shapes of its numbers do not broadcast: "
+                         + ", ".join(f"{k} {b}" for k, b in batch_of.items())) from e
+    try:
+        b = jnp.broadcast_shapes(q.shape[:-1], p)
+    except ValueError as e:
+        raise ValueError(f"q must have shape (..., 4) with a batch shape that broadcasts with the "
+                         f"limit's {p}, got {q.shape}") from e
+    layout = _batch_layout(b, p, limit._regroup)
+    if layout is None:
+        return fn(limit, q)
+    form, lead, k = layout
+    p = (1,) * (len(b) - len(p)) + tuple(p)
+    nv = math.prod(p)
+    fields = {}
+    for name, a in arrs.items():
+        e = a.shape[a.ndim - ev[name]:]
+        if math.prod(batch_of[name]) == 1:  # one limit for all: no batch axes
+            fields[name] = a.reshape(e)
+            continue
+        a = jnp.broadcast_to(a, p + e).reshape((nv,) + e)
+        if k > 1:
+            a = jnp.tile(a, (k,) + (1,) * len(e))
+        fields[name] = a.reshape((nv, 1) + e) if form == "vr" else a
+    if fields:
+        limit = eqx.tree_at(lambda m: [getattr(m, k) for k in fields], limit, list(fields.values()))
+    out = fn(limit, jnp.broadcast_to(q, b + (4,)).reshape(lead + (4,)))
+    return out.reshape(b + out.shape[out.ndim - out_ndim:])
 
 
 # ----------------------------------------------------------------------------- Hinge
@@ -396,6 +494,7 @@ class Hinge(JointLimit):
     lower: Array
     upper: Array
     axis: str = eqx.field(static=True, default="x")
+    _event_ndims: ClassVar[dict[str, int]] = {"lower": 0, "upper": 0}
 
     def __init__(self, lower, upper, axis: str = "x"):
         _axis_index(axis)
@@ -412,12 +511,8 @@ class Hinge(JointLimit):
     def _clamp(self, q):
         return _hinge_twist(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))[0]
 
-    @_jit_when_eager()
-    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
-        q = _quat(q)
+    def _clamp_out(self, q):
         return _hinge_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), _axis_index(self.axis))
-
-    clamp.__doc__ = JointLimit.clamp.__doc__
 
 
 def _hinge_twist(qn: Array, lower: Array, upper: Array, axis: int) -> tuple[Array, Array]:
@@ -514,6 +609,8 @@ class EulerBox(JointLimit):
     lower: Array
     upper: Array
     seq: str = eqx.field(static=True, default="XYZ")
+    _event_ndims: ClassVar[dict[str, int]] = {"lower": 1, "upper": 1}
+    _regroup: ClassVar[bool] = False  # see _batched
 
     def __init__(self, lower, upper, seq: str = "XYZ"):
         _parse_seq(seq)
@@ -536,12 +633,8 @@ class EulerBox(JointLimit):
     def _clamp(self, q):
         return _euler_box_parts(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)[0]
 
-    @_jit_when_eager()
-    def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
-        q = _quat(q)
+    def _clamp_out(self, q):
         return _euler_box_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)
-
-    clamp.__doc__ = JointLimit.clamp.__doc__
 
 
 def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: bool = False) -> tuple[Array, tuple]:
@@ -625,6 +718,7 @@ class _SwingTwistBase(JointLimit):
     twist_axis: str = eqx.field(static=True)
     space: str = eqx.field(static=True)
     order: str = eqx.field(static=True)
+    _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "frame": 1}
 
     def _project_swing(self, u: Array) -> Array:  # (..., 2) in ``space`` -> admissible (..., 2)
         raise NotImplementedError
@@ -684,6 +778,7 @@ class SwingTwist(_SwingTwistBase):
     """
 
     swing: Array  # (..., 2, 2): [swing axis][negative side, positive side], radians
+    _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "swing": 2, "frame": 1}
 
     def __init__(self, twist, swing, *, twist_axis="x", space="qvec", order="swing_twist", frame=None):
         _axis_index(twist_axis)
@@ -722,6 +817,8 @@ class EllipticCylinder(JointLimit):
     twist: Array
     swing: Array
     twist_axis: str = eqx.field(static=True, default="x")
+    _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "swing": 2}
+    _regroup: ClassVar[bool] = False  # see _batched
 
     def __init__(self, twist, swing, *, twist_axis="x"):
         _axis_index(twist_axis)
@@ -740,8 +837,8 @@ class EllipticCylinder(JointLimit):
         dtype = v.dtype
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
-        tl = _computed_once(jnp.sin(self.twist.astype(dtype) / 2))
-        sr = _computed_once(jnp.sin(self.swing.astype(dtype) / 2))
+        tl = _limit_constant(jnp.sin(self.twist.astype(dtype) / 2))
+        sr = _limit_constant(jnp.sin(self.swing.astype(dtype) / 2))
         vt = jnp.clip(v[..., axis], tl[..., 0], tl[..., 1])
         u = _stored_tangent(_project_quadrants(jnp.stack([v[..., jk[0]], v[..., jk[1]]], -1), sr))
         # Keep the twist component; if the two clamps leave the unit ball, shrink the swing
@@ -802,6 +899,7 @@ class Ellipsoid(JointLimit):
     """
 
     angles: Array
+    _event_ndims: ClassVar[dict[str, int]] = {"angles": 1}
 
     def __init__(self, angles):
         self.angles = _as_array(angles, "angles", (3,))
@@ -812,7 +910,7 @@ class Ellipsoid(JointLimit):
         return cls(np.deg2rad(angles))
 
     def _clamp(self, q):
-        c = project_ellipsoid(q[..., 1:], _computed_once(jnp.sin(self.angles.astype(q.dtype) / 2)))
+        c = project_ellipsoid(q[..., 1:], _limit_constant(jnp.sin(self.angles.astype(q.dtype) / 2)))
         # c's cotangent stored once: each of the three dp_i cotangents had recomputed it
         return _materialized(_vec_to_quat_onto_ball(_stored_tangent(c)))  # A/B: f32 95–119 -> 79–110 ns, f64 314 -> 286
 

@@ -19,9 +19,9 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._quaternion import (
     _as_float,
-    _computed_once,
     _eps,
     _jit_when_eager,
+    _limit_constant,
     _quat,
     _shared,
     _sum_last,
@@ -217,11 +217,11 @@ def _clamp_half_angle(c, s, lower, upper) -> tuple[Array, Array, Array]:
     lo, hi = lower / 2, upper / 2
     b_hi = (lo + hi) / 2 + half_pi  # in [0, π]
     b_lo = (lo + hi) / 2 - half_pi  # in [-π, 0]
-    # The limits' sines and cosines computed once (see _computed_once): as separate scalars XLA
+    # The limits' sines and cosines computed once (see _limit_constant): as separate scalars XLA
     # fused them into the per-rotation loops and evaluated them per element (Hinge clamp 29 ->
     # 15 ns per rotation with the limits as jit arguments, SwingTwist qvec 104 -> 79).
     ang = jnp.stack(jnp.broadcast_arrays(lo, hi, b_hi, b_lo), axis=-1)
-    cs, sn = _computed_once(jnp.cos(ang)), _computed_once(jnp.sin(ang))
+    cs, sn = _limit_constant(jnp.cos(ang)), _limit_constant(jnp.sin(ang))
     c_lo, c_hi, cb_hi, cb_lo = (cs[..., i] for i in range(4))
     s_lo, s_hi, sb_hi, sb_lo = (sn[..., i] for i in range(4))
     above = _before(c_hi, s_hi, c, s)  # upper/2 < φ

@@ -406,6 +406,110 @@ def test_batched_limits_and_jit_spellings():
     np.testing.assert_allclose(np.asarray(jax.jit(lim.violation)(q)), np.asarray(lim.violation(q)), atol=1e-14)
 
 
+def _limit_with_batch(kind: str, shape: tuple[int, ...], rng) -> jl.JointLimit:
+    """A limit of ``kind`` with numbers of batch ``shape`` (one limit per element)."""
+    u = lambda a, b, tail=(): jnp.asarray(rng.uniform(a, b, shape + tail))  # noqa: E731
+    twist = (u(-1.2, -0.1), u(0.1, 1.2))
+    if kind == "Hinge":
+        return jl.Hinge(*twist)
+    if kind == "EulerBox":
+        return jl.EulerBox(u(-1.2, -0.1, (3,)), u(0.1, 1.2, (3,)))
+    if kind == "SwingTwist":
+        f = random_quats(max(1, int(np.prod(shape))), seed=int(rng.integers(1 << 30))).reshape(shape + (4,))
+        return jl.SwingTwist(twist, (u(0.2, 1.5), u(0.2, 1.5)), space="mrp", frame=jnp.asarray(f))
+    if kind == "EllipticCylinder":
+        return jl.EllipticCylinder(twist, (u(0.2, 1.5), u(0.2, 1.5)), twist_axis="y")
+    if kind == "Ellipsoid":
+        return jl.Ellipsoid(u(0.2, 1.5, (3,)))
+    pts = np.array([[0.5, 0.1], [-0.2, 0.6], [-0.4, -0.3], [0.3, -0.5]])
+    return jl.SwingHull(twist, pts, order="twist_swing")
+
+
+# (q's batch shape, the limit's batch shape, the layout _batched gives the broadcast batch)
+_LAYOUT_CASES = [
+    ((8, 4), (4,), ("rv", (2, 16), 4)),  # a limit per joint, few joints: 4 frames to a row
+    ((6, 4), (4,), ("rv", (1, 24), 6)),  # the first divisor of 6 from 4
+    ((17, 4), (4,), ("rv", (17, 4), 1)),  # none up to 16: as it is
+    ((3, 17), (17,), ("rv", (3, 17), 1)),  # many joints: as it is
+    ((20, 3), (20, 1), ("vr", (20, 3), 1)),  # a limit per frame
+    ((4, 5), (), ("flat", (20,), 1)),  # one limit
+    ((4,), (3, 4), ("flat", (12,), 1)),  # a limit per rotation, q broadcast
+    ((1, 5), (5,), ("flat", (5,), 1)),  # axes of size 1 dropped
+    ((1, 5, 1), (5,), ("rv", (1, 25), 5)),  # q broadcast along its last batch axis
+    ((2, 17, 3), (17, 1), None),  # interleaved: as it is
+    ((0, 4), (4,), None),  # empty
+    ((7,), (7,), None),  # one axis
+]
+
+
+@pytest.mark.parametrize("qb, pb, layout", _LAYOUT_CASES)
+def test_batch_layout(qb, pb, layout):
+    from jaxlimits._limits import _batch_layout
+
+    b = jnp.broadcast_shapes(qb, pb)
+    assert _batch_layout(b, pb) == layout
+    if layout and layout[2] > 1:  # limits that keep the frames apart
+        assert _batch_layout(b, pb, regroup=False) == ("rv", tuple(x for x in b if x > 1), 1)
+
+
+@pytest.mark.parametrize("kind", ["Hinge", "EulerBox", "SwingTwist", "EllipticCylinder", "Ellipsoid", "SwingHull"])
+def test_batch_layouts_match_one_rotation_at_a_time(kind):
+    # clamp, violation and their gradients (w.r.t. q and the limit's numbers) on broadcast
+    # batches, in every layout, against vmap over the fully broadcast, flattened batch (where
+    # each call sees one rotation and one limit); float64
+    rng = np.random.default_rng(sum(map(ord, kind)))
+    # every layout for one limit; for the others the repeated one (with gradients) and the
+    # per-frame one (the hull's GJK compiles slowly: the first only)
+    # (the cases that differ from others only in k, and the one-axis one, left out)
+    pick = (0, 3, 4, 5, 6, 7, 8, 9, 10) if kind == "SwingTwist" else (0,) if kind == "SwingHull" else (0, 4)
+    cases = [_LAYOUT_CASES[i] for i in pick]
+
+    def one(lim, fields, x):  # one rotation, one limit
+        lim = eqx.tree_at(lambda m: [getattr(m, k) for k in lim._event_ndims if getattr(m, k) is not None], lim, fields)
+        return lim.clamp(x), lim.violation(x)
+
+    def reference(lim, q):
+        names = [k for k in lim._event_ndims if getattr(lim, k) is not None]
+        b = jnp.broadcast_shapes(q.shape[:-1], *[getattr(lim, k).shape[: getattr(lim, k).ndim - lim._event_ndims[k]]
+                                                 for k in names])
+        flat = lambda a, e: jnp.broadcast_to(a, b + a.shape[a.ndim - e:]).reshape((-1,) + a.shape[a.ndim - e:])  # noqa: E731
+        fields = [flat(getattr(lim, k), lim._event_ndims[k]) for k in names]
+        c, v = jax.vmap(one, in_axes=(None, 0, 0))(lim, fields, flat(q, 1))
+        return c.reshape(b + (4,)), v.reshape(b)
+
+    def loss(f, lim, q, w):
+        c, v = f(lim, q)
+        return jnp.sum(c * w) + jnp.sum(jnp.sin(3 * v))
+
+    ours = jax.jit(lambda lim, q: (lim.clamp(q), lim.violation(q)))
+    for qb, pb, _ in cases:
+        lim = _limit_with_batch(kind, pb, rng)
+        m = int(np.prod(qb))
+        q = jnp.asarray(random_quats(max(1, m), seed=len(qb) + sum(qb))[:m].reshape(qb + (4,)))
+        c, v = ours(lim, q)
+        c_ref, v_ref = jax.jit(reference)(lim, q)
+        assert c.shape == c_ref.shape and v.shape == v_ref.shape
+        np.testing.assert_allclose(np.asarray(c), np.asarray(c_ref), atol=1e-12, err_msg=f"{qb} {pb}")
+        np.testing.assert_allclose(np.asarray(v), np.asarray(v_ref), atol=1e-12, err_msg=f"{qb} {pb}")
+        if qb == (8, 4) and kind != "SwingHull":  # gradients with the limit's numbers repeated (the
+            # hull's: its twist is SwingTwist's, and GJK's derivative compiles slowly)
+            w = jnp.asarray(rng.normal(size=c.shape))
+            g = jax.jit(jax.grad(lambda l_, x: loss(ours, l_, x, w), argnums=(0, 1)))(lim, q)
+            g_ref = jax.jit(jax.grad(lambda l_, x: loss(reference, l_, x, w), argnums=(0, 1)))(lim, q)
+            for a, r in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+                assert a.shape == r.shape and np.all(np.isfinite(np.asarray(a)))
+                np.testing.assert_allclose(np.asarray(a), np.asarray(r), atol=1e-10, rtol=1e-10)
+
+
+def test_batch_shapes_that_do_not_broadcast():
+    lim = jl.SwingTwist((jnp.zeros(5) - 1, jnp.ones(5)), (0.5, 0.7))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\).*\(5,\).*\(3, 4\)"):
+        lim.clamp(jnp.zeros((3, 4)))
+    with pytest.raises(ValueError, match="do not broadcast"):
+        frames = jnp.tile(jnp.array([1.0, 0, 0, 0]), (3, 1))
+        jl.SwingTwist((jnp.zeros(5) - 1, jnp.ones(5)), (0.5, 0.7), frame=frames).clamp(jnp.zeros((4,)))
+
+
 def _compiles(f):
     """Number of XLA compiles while running ``f()``."""
     seen = []
