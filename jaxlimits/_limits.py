@@ -1,8 +1,9 @@
 """Joint-limit types: Hinge, EulerBox, SwingTwist, EllipticCylinder, Ellipsoid, ConvexHull, SwingHull.
 
 Every limit is an immutable ``equinox.Module``: its numbers are arrays (differentiable, so limits
-can be learned; a leading batch axis gives one limit per joint), its configuration (axis, space,
-order, sequence) is static. The uniform interface:
+can be learned; leading batch axes give one limit per joint, and q's batch broadcasts with them:
+limits of batch ``(J,)`` clamp q ``(frames, J, 4)``), its configuration (axis, space, order,
+sequence) is static. The uniform interface:
 
 - ``clamp(q) -> q'``: ``(..., 4)`` in and out, canonical (w >= 0). Non-unit input is normalized
   first; a zero or non-finite quaternion gives NaN (no error, no hang). The result is the
@@ -766,7 +767,9 @@ class SwingTwist(_SwingTwistBase):
             perpendicular to the twist axis (for x: about y, then z; for y: z then x; for z:
             x then y). Each may be a pair ``(negative side, positive side)`` for an asymmetric
             limit: the boundary is then four quarter-ellipses that meet with matching tangents
-            on the axes (still convex).
+            on the axes (still convex). As an array: ``(..., 2)`` symmetric, ``(..., 2, 2)``
+            asymmetric, so a ``(2, 2)`` array is one asymmetric limit; for two joints pass the
+            pair ``(a1, a2)`` of ``(2,)`` arrays.
         twist_axis: ``"x"``, ``"y"`` or ``"z"`` (static).
         space: where the swing is clamped (static): ``"qvec"`` (the swing quaternion's vector
             part, radii sin(a/2); the talk's default), ``"expmap"`` (radii a) or ``"mrp"``
