@@ -529,6 +529,13 @@ def numpy_baseline(n):
 # ----------------------------------------------------------------------------- scaling
 
 
+def _random_swing_twists(m: int, rng) -> jl.SwingTwist:
+    """m SwingTwist limits (batch (m,)): twist in [-1.5, -0.1] x [0.1, 1.5], swing in [0.2, 2]."""
+    # swing as a pair of (m,) arrays: a (2, 2) array would be one asymmetric limit
+    return jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, m), rng.uniform(0.1, 1.5, m)], -1),
+                         tuple(rng.uniform(0.2, 2.0, (2, m))))
+
+
 def scaling(sizes, joints, dtype=np.float32):
     lim = jl.SwingTwist(D((-60, 90)), D((100, 70)))
     clamp = jax.jit(_clamp_of)
@@ -544,10 +551,7 @@ def scaling(sizes, joints, dtype=np.float32):
     by_j = []
     n_rot = sizes[-2] if len(sizes) > 1 else sizes[0]
     for j in joints:
-        rng = np.random.default_rng(j)
-        # swing as a pair of (J,) arrays: a (2, 2) array would be one asymmetric limit
-        lim_j = jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, j), rng.uniform(0.1, 1.5, j)], -1),
-                              tuple(rng.uniform(0.2, 2.0, (2, j))))
+        lim_j = _random_swing_twists(j, np.random.default_rng(j))
         q = _data(max(1, n_rot // j) * j, dtype).reshape(-1, j, 4)
         jax.block_until_ready((clamp(lim_j, q), clamp(lim, q)))
         m = q.shape[0] * j
@@ -556,9 +560,7 @@ def scaling(sizes, joints, dtype=np.float32):
         by_j.append({"joints": j, "rotations": m, "clamp_s": t, "ns_per_rotation": t / m * 1e9,
                      "one_limit_ns_per_rotation": t1 / m * 1e9})
     # a limit per rotation (as under vmap over limits and rotations): (m, 2) twist, (m, 2) swing
-    rng = np.random.default_rng(7)
-    lim_m = jl.SwingTwist(np.stack([rng.uniform(-1.5, -0.1, n_rot), rng.uniform(0.1, 1.5, n_rot)], -1),
-                          tuple(rng.uniform(0.2, 2.0, (2, n_rot))))
+    lim_m = _random_swing_twists(n_rot, np.random.default_rng(7))
     q = _data(n_rot, dtype)
     jax.block_until_ready(clamp(lim_m, q))
     t = best_time(clamp, lim_m, q, reps=_reps(n_rot), warm=False)
