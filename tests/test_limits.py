@@ -456,7 +456,7 @@ def test_batch_layout(qb, pb, layout):
 def test_batch_layouts_match_one_rotation_at_a_time(kind):
     # clamp, violation and their gradients (w.r.t. q and the limit's numbers) on broadcast
     # batches, in every layout, against vmap over the fully broadcast, flattened batch (where
-    # each call sees one rotation and one limit); float64
+    # each call sees one rotation and one limit); float64; the regrouped case on the singular set
     rng = np.random.default_rng(sum(map(ord, kind)))
     # every layout for one limit; for the others the repeated one (with gradients) and the
     # per-frame one (the hull's GJK compiles slowly: the first only)
@@ -486,6 +486,13 @@ def test_batch_layouts_match_one_rotation_at_a_time(kind):
         lim = _limit_with_batch(kind, pb, rng)
         m = int(np.prod(qb))
         q = jnp.asarray(random_quats(max(1, m), seed=len(qb) + sum(qb))[:m].reshape(qb + (4,)))
+        if qb == (8, 4):  # the singular set, each row beside its negative: identity, 180° about
+            # each axis, tiny and near-π angles, w = 0, the x-swing singularity (w = x = 0)
+            t = np.linspace(0, np.pi, 8, endpoint=False)
+            rows = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [np.cos(5e-9), np.sin(5e-9), 0, 0],
+                    [np.cos(np.pi / 2 - 5e-8), 0, np.sin(np.pi / 2 - 5e-8), 0], [0, 0.6, 0, 0.8], [0, 0.48, 0.6, 0.64]]
+            rows += [[0, 0, np.cos(a), np.sin(a)] for a in t]
+            q = jnp.asarray(np.concatenate([rows, -np.asarray(rows)]).reshape(qb + (4,)))
         c, v = ours(lim, q)
         c_ref, v_ref = jax.jit(reference)(lim, q)
         assert c.shape == c_ref.shape and v.shape == v_ref.shape
