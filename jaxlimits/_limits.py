@@ -352,6 +352,8 @@ class JointLimit(eqx.Module):
     _event_ndims: ClassVar[dict[str, int]] = {}
     # whether ``_batched`` merges frames into a short joint axis (where measured faster)
     _regroup: ClassVar[bool] = True
+    # whether a large batch's tangent runs in pieces (see ``_tangent_in_pieces``; where measured faster)
+    _tangent_pieces: ClassVar[bool] = False
 
     def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
         raise NotImplementedError
@@ -455,7 +457,9 @@ def _batched(limit: JointLimit, fn, q: Array, out_ndim: int) -> Array:
                          f"limit's {p}, got {q.shape}") from e
     layout = _batch_layout(b, p, limit._regroup)
     if layout is None:
-        return fn(limit, q)
+        # one axis, or none, or interleaved axes: as it is (in pieces along a single axis when
+        # the limit is the same for every rotation)
+        return _tangent_in_pieces(fn, limit, q) if len(b) == 1 and math.prod(p) == 1 else fn(limit, q)
     form, lead, k = layout
     p = (1,) * (len(b) - len(p)) + tuple(p)
     nv = math.prod(p)
@@ -471,8 +475,86 @@ def _batched(limit: JointLimit, fn, q: Array, out_ndim: int) -> Array:
         fields[name] = a.reshape((nv, 1) + e) if form == "vr" else a
     if fields:
         limit = eqx.tree_at(lambda m: [getattr(m, k) for k in fields], limit, list(fields.values()))
-    out = fn(limit, jnp.broadcast_to(q, b + (4,)).reshape(lead + (4,)))
+    q = jnp.broadcast_to(q, b + (4,)).reshape(lead + (4,))
+    # pieces along the leading axis where the limit's numbers do not vary along it: one limit
+    # ("flat", nv = 1) or one per joint along the minor axis ("rv")
+    out = _tangent_in_pieces(fn, limit, q) if form == "rv" or nv == 1 else fn(limit, q)
     return out.reshape(b + out.shape[out.ndim - out_ndim:])
+
+
+# Rotations per piece of a large batch's tangent (see _tangent_in_pieces); 0: never in pieces.
+_PIECE = 65536
+
+
+def _pieces(rows: int, per: int) -> int:
+    """Into how many pieces :func:`_tangent_in_pieces` splits ``rows`` rows of ``per``
+    rotations: the fewest m from ``ceil(rows·per / _PIECE)`` up to 4 times that that divide the
+    rows evenly into pieces of a multiple of 4 rotations (so that each piece of a float32
+    ``(..., 4)`` array starts 64-byte aligned); 1 (no pieces) for fewer than ``2·_PIECE``
+    rotations or where there is no such m. A padded last piece, copied in, measured as slow as
+    no pieces (its copies are full-size temporaries)."""
+    n = rows * per
+    if not _PIECE or n < 2 * _PIECE:
+        return 1
+    m0 = -(-n // _PIECE)
+    return next((m for m in range(m0, min(4 * m0, rows) + 1) if rows % m == 0 and rows // m * per % 4 == 0), 1)
+
+
+def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
+    """``fn(limit, q)`` for ``q (rows, ..., 4)`` whose limit's numbers do not vary along the
+    rows, with its tangent (in reverse mode: its cotangent) computed in pieces of rows
+    (``lax.map``), each piece recomputing its own forward values (``jax.checkpoint``); the
+    value itself is computed on the whole batch as before.
+
+    Why: a differentiated clamp's temporaries are one XLA allocation of ~110 bytes per rotation
+    in float32 (SwingTwist qvec, 10^6 rotations: 115 MB), above glibc's largest mmap threshold
+    (32 MB), so every call maps it afresh and faults in (the kernel zeroing) every page. One
+    piece's (~7 MB at 65536 rotations) is reused from the heap and stays in the caches. The
+    loop also holds no residuals across pieces (only q, which is the input). A/B at 10^6
+    float32 rotations, ns per rotation, whole / pieces: see the README ("Gradients of large
+    batches"). CPU only (on a GPU the allocator pools its buffers and one piece would not fill
+    the device); hull limits not (their GJK runs in chunks of its own, the other way round).
+    Forward mode pays for this: each piece recomputes the forward values the whole-batch value
+    already has."""
+    m = _pieces(q.shape[0], math.prod(q.shape[1:-1])) if limit._tangent_pieces else 1
+    if m == 1 or jax.default_backend() != "cpu":
+        return fn(limit, q)
+    return _piecewise_tangent(fn, m, limit, q)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _piecewise_tangent(fn, m: int, limit: JointLimit, q: Array) -> Array:
+    return fn(limit, q)
+
+
+@functools.partial(_piecewise_tangent.defjvp, symbolic_zeros=True)
+def _piecewise_tangent_jvp(fn, m, primals, tangents):
+    limit, q = primals
+    dlimit, dq = tangents
+    leaves, tdef = jax.tree_util.tree_flatten(limit)
+    dleaves = jax.tree_util.tree_leaves(dlimit, is_leaf=_is_zero)
+    live = [i for i, t in enumerate(dleaves) if not _is_zero(t)]  # the limit's numbers with tangents
+    q_live = not _is_zero(dq)
+    out = fn(limit, q)
+    if not live and not q_live:
+        return out, jnp.zeros_like(out)
+
+    def piece(xs):  # one piece's tangent, along the arguments that have one
+        x, dx = xs
+
+        def f(*args):
+            ls = list(leaves)
+            for i, a in zip(live, args[q_live:]):
+                ls[i] = a
+            return fn(jax.tree_util.tree_unflatten(tdef, ls), args[0] if q_live else x)
+
+        primals = ([x] if q_live else []) + [leaves[i] for i in live]
+        tangents = ([dx] if q_live else []) + [dleaves[i] for i in live]
+        return jax.jvp(f, primals, tangents)[1]
+
+    split = lambda a: a.reshape((m, a.shape[0] // m) + a.shape[1:])  # noqa: E731
+    d = jax.lax.map(jax.checkpoint(piece), (split(q), split(dq if q_live else q)))
+    return out, d.reshape(q.shape[:1] + d.shape[2:])
 
 
 # ----------------------------------------------------------------------------- Hinge
@@ -720,6 +802,7 @@ class _SwingTwistBase(JointLimit):
     space: str = eqx.field(static=True)
     order: str = eqx.field(static=True)
     _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "frame": 1}
+    _tangent_pieces: ClassVar[bool] = True  # see _tangent_in_pieces
 
     def _project_swing(self, u: Array) -> Array:  # (..., 2) in ``space`` -> admissible (..., 2)
         raise NotImplementedError
@@ -822,6 +905,7 @@ class EllipticCylinder(JointLimit):
     twist_axis: str = eqx.field(static=True, default="x")
     _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "swing": 2}
     _regroup: ClassVar[bool] = False  # see _batched
+    _tangent_pieces: ClassVar[bool] = True  # see _tangent_in_pieces
 
     def __init__(self, twist, swing, *, twist_axis="x"):
         _axis_index(twist_axis)
@@ -1052,6 +1136,7 @@ class SwingHull(_SwingTwistBase):
 
     columns: tuple[Float[Array, " n"], ...]
     max_iters: int = eqx.field(static=True)
+    _tangent_pieces: ClassVar[bool] = False  # GJK runs in chunks of its own (see _tangent_in_pieces)
 
     def __init__(self, twist, points, *, twist_axis="x", space="qvec", order="swing_twist", frame=None,
                  max_iters: int = 64):

@@ -1,5 +1,5 @@
-"""Test helpers: tolerances, sign-insensitive comparison, finite differences. The samplers live in
-experiments/problems.py (shared with the experiments) and are re-exported here."""
+"""Test helpers: tolerances, sign-insensitive comparison, finite differences, jaxpr walks. The
+samplers live in experiments/problems.py (shared with the experiments) and are re-exported here."""
 
 from __future__ import annotations
 
@@ -30,3 +30,17 @@ def fd_jacobian(f, x, eps=None):
         e[i] = eps
         cols.append((np.asarray(f(x + e), np.float64) - np.asarray(f(x - e), np.float64)) / (2 * eps))
     return np.stack(cols, -1)
+
+
+def eqns(jaxpr):
+    """Every equation of a (closed) jaxpr, those of nested jaxprs included."""
+    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
+        yield eqn
+        for p in eqn.params.values():
+            if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
+                yield from eqns(p)
+
+
+def scan_lengths(jaxpr) -> list:
+    """Lengths of the scans in a (closed) jaxpr, nested ones included."""
+    return [e.params["length"] for e in eqns(jaxpr) if e.primitive.name == "scan"]

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fd_jacobian
+from helpers import eqns, fd_jacobian, scan_lengths
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -381,21 +381,7 @@ def test_chunked_batches_match_one_piece(monkeypatch):
     _, lin = jax.jit(lambda q: jax.linearize(lim.clamp, q))(q)  # jitted: eager, it ran op by op
     # one loop in the linearization: project_convex's chunks of the 2 x 202 queries (v and the
     # antipodes), not the clamp's chunks of 202 rotations (each with project_convex's inside)
-    assert _scan_lengths(jax.make_jaxpr(lin)(q)) == [-(-2 * 202 // 64)]
-
-
-def _eqns(jaxpr):
-    """Every equation of a (closed) jaxpr, those of nested jaxprs included."""
-    for eqn in jaxpr.jaxpr.eqns if hasattr(jaxpr, "jaxpr") else jaxpr.eqns:
-        yield eqn
-        for p in eqn.params.values():
-            if hasattr(p, "eqns") or hasattr(p, "jaxpr"):
-                yield from _eqns(p)
-
-
-def _scan_lengths(jaxpr) -> list:
-    """Lengths of the scans in a (closed) jaxpr, nested ones included."""
-    return [e.params["length"] for e in _eqns(jaxpr) if e.primitive.name == "scan"]
+    assert scan_lengths(jax.make_jaxpr(lin)(q)) == [-(-2 * 202 // 64)]
 
 
 def test_polytope_from_columns_and_hull_points():
@@ -638,7 +624,7 @@ def test_rounded_box_derivatives_match_the_closed_form():
 
 def _while_states(jaxpr) -> list:
     """Shapes of the loop state of every while loop in a (closed) jaxpr, nested ones included."""
-    return [[tuple(v.aval.shape) for v in e.outvars] for e in _eqns(jaxpr) if e.primitive.name == "while"]
+    return [[tuple(v.aval.shape) for v in e.outvars] for e in eqns(jaxpr) if e.primitive.name == "while"]
 
 
 def test_vmap_over_queries_runs_one_flat_batch(monkeypatch):

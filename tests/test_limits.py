@@ -6,7 +6,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fd_jacobian, quat_close_up_to_sign, random_quats, singular_quats
+from helpers import fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -506,6 +506,65 @@ def test_batch_layouts_match_one_rotation_at_a_time(kind):
             for a, r in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
                 assert a.shape == r.shape and np.all(np.isfinite(np.asarray(a)))
                 np.testing.assert_allclose(np.asarray(a), np.asarray(r), atol=1e-10, rtol=1e-10)
+
+
+def test_tangent_piece_counts():
+    from jaxlimits._limits import _PIECE, _pieces
+
+    assert _PIECE == 65536
+    assert _pieces(10**6, 1) == 16 and _pieces(10**7, 1) == 160 and _pieces(2**20, 1) == 16
+    assert _pieces(62500, 16) == 20  # (250000, 4) frames x joints regrouped to rows of 16
+    assert _pieces(2 * _PIECE - 1, 1) == 1 and _pieces(2 * _PIECE, 1) == 2  # small batches whole
+    assert _pieces(1_000_003, 1) == 1  # a prime: no even split, whole
+    assert _pieces(4 * 65537, 1) == 1  # pieces of 65537 rotations would start unaligned: whole
+
+
+def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
+    # with _PIECE = 16 the 80-rotation batches' tangents run in 5 pieces (a scan of length 5 in
+    # the linearization, none in the value's computation): values, reverse mode w.r.t. the
+    # limit's numbers and q together, forward mode along q alone and along the limit's numbers
+    # alone (the symbolic-zero paths; violation's there), and once forward over reverse, against
+    # the whole batch; float64
+    import jaxlimits._limits as L
+
+    rng = np.random.default_rng(7)
+    # (kind, q's batch shape, the limit's, in pieces): one axis and one limit; a limit per joint
+    # (rows of 4 frames x 4 joints); a limit per frame, which varies along the rows; the other
+    # kinds' switch (EllipticCylinder's values take the same path as SwingTwist's: not compared)
+    cases = [("SwingTwist", (80,), (), True), ("SwingTwist", (20, 4), (4,), True),
+             ("SwingTwist", (4, 20), (4, 1), False), ("EllipticCylinder", (80,), (), True),
+             ("Ellipsoid", (80,), (), False), ("SwingHull", (80,), (), False)]
+    for i, (kind, qb, pb, in_pieces) in enumerate(cases):
+        lim = _limit_with_batch(kind, pb, rng)
+        q = jnp.asarray(random_quats(80, seed=len(qb)).reshape(qb + (4,)))
+        w, dq = (jnp.asarray(rng.normal(size=q.shape)) for _ in range(2))
+        dlim = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), lim)
+
+        def loss(l_, x):
+            return jnp.sum(l_.clamp(x) * w)
+
+        def every(l_, x, i=i):
+            out = [l_.clamp(x), jax.grad(loss, argnums=(0, 1))(l_, x), jax.jvp(lambda y: l_.clamp(y), (x,), (dq,)),
+                   jax.jvp(lambda m: m.violation(x), (l_,), (dlim,))]
+            return out + [jax.jvp(lambda y: jax.grad(loss, argnums=1)(l_, y), (x,), (dq,))] if i == 0 else out
+
+        monkeypatch.setattr(L, "_PIECE", 16)
+        n_value = scan_lengths(jax.make_jaxpr(lambda l_, x: l_.clamp(x))(lim, q))
+        n_grad = scan_lengths(jax.make_jaxpr(jax.grad(loss))(lim, q))
+        assert (5 in n_grad) == in_pieces and 5 not in n_value, (kind, qb, pb, n_value, n_grad)
+        if not in_pieces or kind != "SwingTwist":
+            continue
+        got = jax.jit(every)(lim, q)
+        monkeypatch.setattr(L, "_PIECE", 0)
+        ref = jax.jit(lambda l_, x: every(l_, x))(lim, q)
+        # violation's tangent only off the boundary: on it (a rotation inside, its violation
+        # ~1e-16, the angle of the recomposition's rounding) |v| has a kink and the tangent
+        # follows the rounding, which differs between the two computations
+        off = np.asarray(ref[3][0]) > 1e-9
+        ref[3], got[3] = (ref[3][0], ref[3][1][off]), (got[3][0], got[3][1][off])
+        for a, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            assert a.shape == r.shape and np.all(np.isfinite(np.asarray(a)))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(r), atol=1e-11, rtol=1e-11, err_msg=f"{kind} {qb}")
 
 
 def test_batch_shapes_that_do_not_broadcast():
