@@ -440,7 +440,9 @@ def _batched(limit: JointLimit, fn, q: Array, out_ndim: int) -> Array:
     and EllipticCylinder (148–167 / 415–489 -> 166–197 / 430–495) were slower this way, so
     they keep the frames apart (``_regroup = False``); transposing q to ``(V, R)`` made those
     two slower still (+30–45 ns). ``(V, R)`` and interleaved axes keep their order. Each
-    rotation's computation is the same in every layout.
+    rotation's computation is the same in every layout. Where the limit's numbers do not vary
+    along the leading axis, a large batch's tangent runs in pieces along it
+    (:func:`_tangent_in_pieces`).
     """
     ev = limit._event_ndims
     arrs = {k: a for k in ev if (a := getattr(limit, k)) is not None}
@@ -506,16 +508,19 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     (``lax.map``), each piece recomputing its own forward values (``jax.checkpoint``); the
     value itself is computed on the whole batch as before.
 
-    Why: a differentiated clamp's temporaries are one XLA allocation of ~110 bytes per rotation
+    Why: a differentiated clamp's temporaries are one XLA allocation of ~115 bytes per rotation
     in float32 (SwingTwist qvec, 10^6 rotations: 115 MB), above glibc's largest mmap threshold
     (32 MB), so every call maps it afresh and faults in (the kernel zeroing) every page. One
-    piece's (~7 MB at 65536 rotations) is reused from the heap and stays in the caches. The
-    loop also holds no residuals across pieces (only q, which is the input). A/B at 10^6
-    float32 rotations, ns per rotation, whole / pieces: see the README ("Gradients of large
-    batches"). CPU only (on a GPU the allocator pools its buffers and one piece would not fill
-    the device); hull limits not (their GJK runs in chunks of its own, the other way round).
-    Forward mode pays for this: each piece recomputes the forward values the whole-batch value
-    already has."""
+    piece's (~7-10 MB at 65536 rotations) is reused from the heap and stays in the caches; the
+    loop holds no residuals across pieces (only q, which is the input). In-process A/B, 10^6
+    float32 rotations, cotangent of q, ns per rotation, whole -> pieces: SwingTwist qvec 93.7 ->
+    45.4, mrp 136.4 -> 50.4, expmap 125.4 -> 77.0, EllipticCylinder 401.6 -> 176.1 (value and
+    gradient 121.8 -> 66.1 ... 388 -> 332; with the value returned as well, whose whole-batch
+    computation keeps its 30.5 MB, mrp 142 -> 82). Forward mode pays a recompute of each piece's
+    forward values: EllipticCylinder 230 -> 322. Hinge (6 -> 38), EulerBox (199 -> 274) and
+    Ellipsoid (122 -> 135) were slower so and stay whole (``_tangent_pieces``), and the hulls
+    run GJK in chunks of their own (the other way round). CPU only: on a GPU the allocator pools
+    its buffers and one piece would not fill the device. README: "Gradients of large batches"."""
     m = _pieces(q.shape[0], math.prod(q.shape[1:-1])) if limit._tangent_pieces else 1
     if m == 1 or jax.default_backend() != "cpu":
         return fn(limit, q)
