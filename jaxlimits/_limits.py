@@ -544,7 +544,7 @@ def _piecewise_tangent_jvp(fn, m, primals, tangents):
     if not live and not q_live:
         return out, jnp.zeros_like(out)
 
-    def piece(xs):  # one piece's tangent, along the arguments that have one
+    def piece(xs):  # one piece's tangent, along the arguments that have one (dx: None if q's is zero)
         x, dx = xs
 
         def f(*args):
@@ -558,7 +558,7 @@ def _piecewise_tangent_jvp(fn, m, primals, tangents):
         return jax.jvp(f, primals, tangents)[1]
 
     split = lambda a: a.reshape((m, a.shape[0] // m) + a.shape[1:])  # noqa: E731
-    d = jax.lax.map(jax.checkpoint(piece), (split(q), split(dq if q_live else q)))
+    d = jax.lax.map(jax.checkpoint(piece), (split(q), split(dq) if q_live else None))
     return out, d.reshape(q.shape[:1] + d.shape[2:])
 
 
