@@ -80,12 +80,34 @@ def _where(c, a, b):
     """``jnp.where(c, a, b)`` as one ``lax.select`` on broadcast operands. ``jnp.where`` is a
     jitted function: each of its ~250 uses in a ConvexHull clamp was a nested call that vmap
     batched and lowering emitted on its own (trace + lower of ``jit(vmap(clamp))``, with the
-    batched initial state below: 0.61 -> 0.36 s, float32)."""
+    batched initial state below: 0.61 -> 0.36 s, float32). Operands that are already arrays of
+    one shape and dtype (most of GJK's) go to ``lax.select`` directly."""
+    if (isinstance(a, jax.Array) and isinstance(b, jax.Array) and isinstance(c, jax.Array)
+            and a.dtype == b.dtype and a.shape == b.shape == c.shape):
+        return jax.lax.select(c, a, b)
     a, b = jnp.asarray(a), jnp.asarray(b)
     dt = jnp.result_type(a, b)
     shape = jnp.broadcast_shapes(jnp.shape(c), a.shape, b.shape)
     return jax.lax.select(jnp.broadcast_to(c, shape), jnp.broadcast_to(a.astype(dt), shape),
                           jnp.broadcast_to(b.astype(dt), shape))
+
+
+def _lax_binary(lax_op, py_op):
+    """``x op y`` by the lax primitive when x and y are arrays of one dtype with equal shapes or
+    one a scalar (GJK's component arithmetic), else by the Python operator (jnp's promotion
+    and broadcasting). Each operator on a tracer is a nested jitted jnp call, ~2x the trace
+    time of the primitive."""
+    def op(x, y):
+        if (isinstance(x, jax.Array) and isinstance(y, jax.Array) and x.dtype == y.dtype
+                and (x.shape == y.shape or not x.ndim or not y.ndim)):
+            return lax_op(x, y)
+        return py_op(x, y)
+    return op
+
+
+_add = _lax_binary(jax.lax.add, operator.add)
+_mul = _lax_binary(jax.lax.mul, operator.mul)
+_minus = _lax_binary(jax.lax.sub, operator.sub)
 
 
 # ----------------------------------------------------------------------------- shapes
@@ -140,12 +162,19 @@ class ConvexShape(eqx.Module):
 
 def _columns(a: Array) -> tuple[Array, ...]:
     """The trailing axis of ``(..., n, d)`` points as d arrays ``(..., n)``."""
-    return tuple(a[..., j] for j in range(a.shape[-1]))
+    return tuple(jax.lax.index_in_dim(a, j, -1, keepdims=False) for j in range(a.shape[-1]))
 
 
 def _check_dim(d: int, what: str) -> None:
     if d not in (2, 3):
         raise ValueError(f"{what} must have shape (..., 2) or (..., 3), got trailing size {d}")
+
+
+def _outer(c: Array, u: Array) -> tuple[Array, Array]:
+    """``(c[:, None], u[None, :])`` broadcast to ``(n, m)`` for ``c (n,)`` and ``u (m,)`` (same
+    dtype; u may be a scalar)."""
+    shape = (c.shape[0],) + jnp.shape(u)
+    return jax.lax.broadcast_in_dim(c, shape, (0,)), jax.lax.broadcast_in_dim(u, shape, tuple(range(1, len(shape))))
 
 
 def _first_argmax(s: Array) -> Array:
@@ -160,9 +189,12 @@ def _first_argmax(s: Array) -> Array:
     idx = jnp.arange(size, dtype=jnp.int32)[:, None] % n
     if size > n:
         s = jnp.concatenate([s, jnp.full((size - n,) + s.shape[1:], -jnp.inf, s.dtype)])
+    def half(a, start):  # a[start::2]
+        return jax.lax.slice_in_dim(a, start, a.shape[0], stride=2)
+
     while s.shape[0] > 1:
-        right = s[1::2] > s[0::2]
-        s, idx = _where(right, s[1::2], s[0::2]), _where(right, idx[1::2], idx[0::2])
+        right = jax.lax.gt(half(s, 1), half(s, 0))
+        s, idx = _where(right, half(s, 1), half(s, 0)), _where(right, half(idx, 1), half(idx, 0))
     return _computed_once(jnp.broadcast_to(idx[0], s.shape[1:]))
 
 
@@ -210,13 +242,13 @@ class Polytope(ConvexShape):
     def support(self, u):
         # argmax, not _first_argmax: one direction is GJK's axis supports, which XLA folds to
         # constants; the tournament there made a ConvexHull clamp's compile ~30% slower
-        i = jnp.argmax(_sum([c * u[j] for j, c in enumerate(self.columns)]))
-        return jnp.stack([c[i] for c in self.columns])
+        i = jnp.argmax(_sum([_mul(c, uj) for c, uj in zip(self.columns, _columns(u))]))
+        return jnp.stack([jax.lax.dynamic_index_in_dim(c, i, keepdims=False) for c in self.columns])
 
     def _supports(self, u):
         # scores (n, m), the points on the major axis: the first maximum of each column by a
         # tournament of rows (see _first_argmax), elementwise across the m directions
-        i = _first_argmax(_sum([c[:, None] * uj[None, :] for c, uj in zip(self.columns, u)]))
+        i = _first_argmax(_sum([_mul(*_outer(c, uj)) for c, uj in zip(self.columns, u)]))
         return tuple(c[i] for c in self.columns)
 
     def _supports_at(self, u, x):
@@ -224,7 +256,7 @@ class Polytope(ConvexShape):
         # argmax of u·x may pick another vertex at a near tie, such as the 4 of an axis-aligned
         # box face when u is ±e_x up to rounding
         del u
-        i = _first_argmax(-_sum([(c[:, None] - xj[None, :]) ** 2 for c, xj in zip(self.columns, x)]))
+        i = _first_argmax(-_sum([jnp.square(_minus(*_outer(c, xj))) for c, xj in zip(self.columns, x)]))
         return tuple(c[i] for c in self.columns)
 
     def interior_point(self):
@@ -390,33 +422,33 @@ def _compaction(k: int) -> np.ndarray:
 
 
 def _sum(xs):
-    return functools.reduce(operator.add, xs)
+    return functools.reduce(_add, xs)
 
 
 def _dot(a, b):
-    return _sum([x * y for x, y in zip(a, b)])
+    return _sum([_mul(x, y) for x, y in zip(a, b)])
 
 
 def _sub(a, b):
-    return tuple(x - y for x, y in zip(a, b))
+    return tuple(_minus(x, y) for x, y in zip(a, b))
 
 
 def _scale(a, s):
-    return tuple(x * s for x in a)
+    return tuple(_mul(x, s) for x in a)
 
 
 def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    return tuple(_minus(_mul(a[i], b[j]), _mul(a[j], b[i])) for i, j in ((1, 2), (2, 0), (0, 1)))
 
 
 def _cross2(a, b):
-    return a[0] * b[1] - a[1] * b[0]
+    return _minus(_mul(a[0], b[1]), _mul(a[1], b[0]))
 
 
 def _components(a: Array) -> tuple:
     """The trailing axis of ``a`` as a tuple of arrays (a vector as its d scalars, ``(m, d)``
     queries as d arrays ``(m,)``)."""
-    return tuple(a[..., i] for i in range(a.shape[-1]))
+    return _columns(a)
 
 
 def _support(shape: ConvexShape, u: tuple) -> tuple:
@@ -493,18 +525,33 @@ def _subset_closest(y: list, idx: tuple[int, ...], eps: float) -> tuple[list, tu
     return lam, x, ok
 
 
-def _select(a, i: Array) -> Array:
+def _array(x) -> Array:
+    return x if isinstance(x, jax.Array) else jnp.asarray(x)
+
+
+def _index_masks(i: Array, n: int) -> list:
+    """``[i == 1, ..., i == n - 1]`` for a traced index ``i``: what :func:`_select` reads."""
+    return [jax.lax.eq(i, np.asarray(j, i.dtype)) for j in range(1, n)]
+
+
+def _select(a, i: Array, masks: list | None = None) -> Array:
     """``a[i]`` along the (short, static) leading axis of a list or constant table for a traced
-    index, by selects (no gather, no multiply: non-finite entries elsewhere cannot leak in)."""
-    out = jnp.asarray(a[0])
+    index, by selects (no gather, no multiply: non-finite entries elsewhere cannot leak in).
+    ``masks``: :func:`_index_masks` of ``i``, when several selects share the index."""
+    masks = _index_masks(i, len(a)) if masks is None else masks
+    out = _array(a[0])
     for j in range(1, len(a)):
-        out = _where(i == j, jnp.asarray(a[j]), out)
+        out = _where(masks[j - 1], _array(a[j]), out)
     return out
 
 
 def _permute(a: list, order: list) -> list:
     """``[a[order[t]] for t]`` for a list of vectors and traced slot indices, by selects."""
-    return [tuple(_select([v[j] for v in a], o) for j in range(len(a[0]))) for o in order]
+    out = []
+    for o in order:
+        masks = _index_masks(o, len(a))
+        out.append(tuple(_select([v[j] for v in a], o, masks) for j in range(len(a[0]))))
+    return out
 
 
 def _sub_distance(y: list, size: Array) -> tuple[Array, list, tuple]:
@@ -532,8 +579,9 @@ def _sub_distance(y: list, size: Array) -> tuple[Array, list, tuple]:
     # computed once and stored: every slot of the new simplex is selected by it (XLA would
     # otherwise evaluate the whole comparison chain again inside each of those selects)
     sel = _computed_once(sel)
-    lam = [_select([lm[i] for lm in lams], sel) for i in range(k)]
-    x = tuple(_select([xj[i] for xj in xs], sel) for i in range(len(y[0])))
+    masks = _index_masks(sel, len(subsets))
+    lam = [_select([lm[i] for lm in lams], sel, masks) for i in range(k)]
+    x = tuple(_select([xj[i] for xj in xs], sel, masks) for i in range(len(y[0])))
     return sel, lam, x
 
 
@@ -661,7 +709,8 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         n_dirs = [u] + dirs[:-1]
         n_pts = [w] + pts[:-1]
         n_sel, n_lam, n_v = _sub_distance([_sub(q, pv) for q in n_pts], jnp.minimum(size + 1, k))
-        order = [_computed_once(_select(order_table[:, t], n_sel)) for t in range(k)]
+        sel_masks = _index_masks(n_sel, len(order_table))
+        order = [_computed_once(_select(order_table[:, t], n_sel, sel_masks)) for t in range(k)]
         # No-progress test. Adding w lowers |v|² by at least gap²/|w − x|², which the rounding
         # of |v|² (a few eps·|v|²) hides when the step is short (float32: a query 0.9 from a
         # box, 1.7e-4 along an edge past its end vertex, lowers 0.75 by 3e-8); a required
@@ -681,7 +730,7 @@ def _gjk(p: Array, shape: ConvexShape, max_iters: int):
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: _where(frozen, b, a), new, old)  # noqa: E731
         return (
             keep(_permute(n_dirs, order), dirs), keep(_permute(n_pts, order), pts),
-            keep(_select(size_table, n_sel), size), keep(n_lam, lam), keep(n_v, v),
+            keep(_select(size_table, n_sel, sel_masks), size), keep(n_lam, lam), keep(n_v, v),
             it + (running & ~stop).astype(it.dtype), _where(running, done, done_old),
             _where(running, inside, inside_old), levelled | (~frozen & ~decrease),
         )
@@ -814,7 +863,8 @@ def _face_point(p: Array, shape: ConvexShape, dirs: list, pts: list, size: Array
         y.append(tuple(xj + (sj - jax.lax.stop_gradient(sj)) - pj for xj, sj, pj in zip(x, s, pv)))
     eps = _eps(p.dtype)
     xs = [_subset_closest(y, tuple(range(m)), eps)[1] for m in range(1, len(dirs) + 1)]
-    return p + jnp.stack([_select([xm[j] for xm in xs], size - 1) for j in range(p.shape[-1])], -1)
+    masks = _index_masks(size - 1, len(xs))
+    return p + jnp.stack([_select([xm[j] for xm in xs], size - 1, masks) for j in range(p.shape[-1])], -1)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
