@@ -674,3 +674,29 @@ def test_vmap_over_queries_runs_one_flat_batch(monkeypatch):
     for i in range(3):
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(jl.project_convex(x[0, 0], jl.Polytope(vb[i]))),
                                    rtol=0, atol=1e-12)
+
+
+def test_component_arithmetic_matches_jnp():
+    """GJK's lax-primitive arithmetic (_add, _mul, _minus, _where) gives jnp's results, dtypes
+    and shapes: the primitive for arrays of one dtype with equal shapes or a scalar, jnp's
+    promotion and broadcasting otherwise (mixed dtypes, (n, 1) x (1, m), Python scalars)."""
+    g = jl._gjk
+    f32, f64 = jnp.float32, jnp.float64
+    x = jnp.arange(1.0, 4.0, dtype=f32)
+    cases = [(x, 2 * x), (x, jnp.asarray(3.0, f32)), (jnp.asarray(3.0, f32), x), (x, x.astype(f64)),
+             (x[:, None], x[None, :2]), (x, 2.5), (1.5, x), (jnp.asarray(2, jnp.int32), x)]
+    for a, b in cases:
+        for ours, ref in ((g._add, jnp.add), (g._mul, jnp.multiply), (g._minus, jnp.subtract)):
+            got, want = ours(a, b), ref(a, b)
+            assert got.dtype == want.dtype and got.shape == want.shape, (ours, a, b)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        got = jax.jit(lambda a, b, ours=g._mul: ours(a, b))(a, b)  # traced: the same
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(jnp.multiply(a, b)))
+    c = x > 1.5
+    for a, b in ((x, -x), (x, 0), (x[None, :], x[:, None]), (x, x.astype(f64))):
+        got, want = g._where(c, a, b), jnp.where(c, a, b)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    sel = jnp.asarray([2, 0, 1], jnp.int32)
+    table = [x, 2 * x, 3 * x]
+    np.testing.assert_array_equal(np.asarray(g._select(table, sel)), np.asarray(jnp.stack(table)[sel, jnp.arange(3)]))
