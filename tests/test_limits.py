@@ -567,6 +567,29 @@ def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
             np.testing.assert_allclose(np.asarray(a), np.asarray(r), atol=1e-11, rtol=1e-11, err_msg=f"{kind} {qb}")
 
 
+
+@pytest.mark.parametrize("kind", ["swing-expmap-twist_swing", "cylinder"])
+def test_tangent_in_pieces_finite_on_the_singular_set(kind, dtype, monkeypatch):
+    # the singular set (identity, 180° swings, q and -q, near-π rotations: 498 rotations, plus 22
+    # random) with _PIECE = 104: 520 rows in 5 pieces (a scan of length 5; the Newton loops'
+    # are 6 and 8). Reverse mode w.r.t. the limit and q and
+    # forward mode along q are finite in every entry. (Not compared with the whole batch: at
+    # these rows the gradient has kinks whose side follows the rounding.)
+    import jaxlimits._limits as L
+
+    monkeypatch.setattr(L, "_PIECE", 104)
+    lim = make_limit(kind, np.random.default_rng(5))
+    q = jnp.asarray(np.concatenate([singular_quats(), random_quats(22, seed=3)]), dtype)
+    w = jnp.cos(3 * q)
+
+    def every(l_, x):
+        loss = lambda m, y: jnp.sum(m.clamp(y) * w) + jnp.sum(m.violation(y))  # noqa: E731
+        return jax.grad(loss, argnums=(0, 1))(l_, x), jax.jvp(lambda y: l_.clamp(y), (x,), (w,))
+
+    assert 5 in scan_lengths(jax.make_jaxpr(every)(lim, q))
+    for leaf in jax.tree.leaves(jax.jit(every)(lim, q)):
+        assert np.all(np.isfinite(np.asarray(leaf))), kind
+
 def test_batch_shapes_that_do_not_broadcast():
     lim = jl.SwingTwist((jnp.zeros(5) - 1, jnp.ones(5)), (0.5, 0.7))
     with pytest.raises(ValueError, match=r"\(\.\.\., 4\).*\(5,\).*\(3, 4\)"):
