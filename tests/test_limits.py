@@ -586,8 +586,9 @@ def test_tangent_in_pieces_finite_on_the_singular_set(kind, dtype, monkeypatch):
         loss = lambda m, y: jnp.sum(m.clamp(y) * w) + jnp.sum(m.violation(y))  # noqa: E731
         return jax.grad(loss, argnums=(0, 1))(l_, x), jax.jvp(lambda y: l_.clamp(y), (x,), (w,))
 
-    assert 5 in scan_lengths(jax.make_jaxpr(every)(lim, q))
-    for leaf in jax.tree.leaves(jax.jit(every)(lim, q)):
+    traced = jax.jit(every).trace(lim, q)  # one trace for the jaxpr check and the run
+    assert 5 in scan_lengths(traced.jaxpr)
+    for leaf in jax.tree.leaves(traced.lower().compile()(lim, q)):
         assert np.all(np.isfinite(np.asarray(leaf))), kind
 
 def test_batch_shapes_that_do_not_broadcast():
