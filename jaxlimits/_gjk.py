@@ -242,6 +242,7 @@ class Polytope(ConvexShape):
     def support(self, u):
         # argmax, not _first_argmax: one direction is GJK's axis supports, which XLA folds to
         # constants; the tournament there made a ConvexHull clamp's compile ~30% slower
+        u = jnp.asarray(u)
         i = jnp.argmax(_sum([_mul(c, uj) for c, uj in zip(self.columns, _columns(u))]))
         return jnp.stack([jax.lax.dynamic_index_in_dim(c, i, keepdims=False) for c in self.columns])
 
@@ -531,6 +532,7 @@ def _array(x) -> Array:
 
 def _index_masks(i: Array, n: int) -> list:
     """``[i == 1, ..., i == n - 1]`` for a traced index ``i``: what :func:`_select` reads."""
+    i = _array(i)
     return [jax.lax.eq(i, np.asarray(j, i.dtype)) for j in range(1, n)]
 
 

@@ -697,6 +697,11 @@ def test_component_arithmetic_matches_jnp():
         got, want = g._where(c, a, b), jnp.where(c, a, b)
         assert got.dtype == want.dtype and got.shape == want.shape
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    # the public support takes any array-like direction, as before
+    poly = jl.Polytope(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]))
+    for u in ([1.0, 2.0, 3.0], (3.0, 2.0, 1.0), np.array([1.0, 3.0, 2.0]), jnp.array([-1.0, -1.0, -1.0])):
+        want = poly.vertices[int(np.argmax(np.asarray(poly.vertices) @ np.asarray(u)))]
+        np.testing.assert_array_equal(np.asarray(poly.support(u)), np.asarray(want))
     sel = jnp.asarray([2, 0, 1], jnp.int32)
     table = [x, 2 * x, 3 * x]
     np.testing.assert_array_equal(np.asarray(g._select(table, sel)), np.asarray(jnp.stack(table)[sel, jnp.arange(3)]))
