@@ -193,8 +193,9 @@ def _first_argmax(s: Array) -> Array:
         return jax.lax.slice_in_dim(a, start, a.shape[0], stride=2)
 
     while s.shape[0] > 1:
-        right = jax.lax.gt(half(s, 1), half(s, 0))
-        s, idx = _where(right, half(s, 1), half(s, 0)), _where(right, half(idx, 1), half(idx, 0))
+        s1, s0 = half(s, 1), half(s, 0)
+        right = jax.lax.gt(s1, s0)
+        s, idx = _where(right, s1, s0), _where(right, half(idx, 1), half(idx, 0))
     return _computed_once(jnp.broadcast_to(idx[0], s.shape[1:]))
 
 

@@ -518,7 +518,7 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     gradient 121.8 -> 66.1 ... 388 -> 332; with the value returned as well, whose whole-batch
     computation keeps its 30.5 MB, mrp 142 -> 82). Forward mode pays a recompute of each piece's
     forward values: EllipticCylinder 230 -> 322. Hinge (6 -> 38), EulerBox (199 -> 274) and
-    Ellipsoid (122 -> 135) were slower so and stay whole (``_tangent_pieces``), and the hulls
+    Ellipsoid (122 -> 135) were slower in pieces and stay whole (``_tangent_pieces``), and the hulls
     run GJK in chunks of their own (the other way round). CPU only: on a GPU the allocator pools
     its buffers and one piece would not fill the device. README: "Gradients of large batches"."""
     m = _pieces(q.shape[0], math.prod(q.shape[1:-1])) if limit._tangent_pieces else 1

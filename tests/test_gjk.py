@@ -679,7 +679,8 @@ def test_vmap_over_queries_runs_one_flat_batch(monkeypatch):
 def test_component_arithmetic_matches_jnp():
     """GJK's lax-primitive arithmetic (_add, _mul, _minus, _where) gives jnp's results, dtypes
     and shapes: the primitive for arrays of one dtype with equal shapes or a scalar, jnp's
-    promotion and broadcasting otherwise (mixed dtypes, (n, 1) x (1, m), Python scalars)."""
+    promotion and broadcasting otherwise (mixed dtypes, (n, 1) x (1, m), Python scalars);
+    Polytope.support takes any array-like direction; _select picks per lane."""
     g = jl._gjk
     f32, f64 = jnp.float32, jnp.float64
     x = jnp.arange(1.0, 4.0, dtype=f32)
