@@ -24,6 +24,7 @@ through one cached ``jax.jit`` (see ``_jit_when_eager``); traced, they are inlin
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from typing import ClassVar
@@ -48,7 +49,14 @@ from ._maps import (
     _qvec_w,
     qvec_to_quat,
 )
-from ._projection import _project_parts, default_steps, project_ellipsoid
+from ._projection import (
+    _project_parts,
+    default_steps,
+    given_multipliers,
+    multipliers_given,
+    project_ellipsoid,
+    recorded_multipliers,
+)
 from ._quaternion import (
     _eps,
     _jit_when_eager,
@@ -354,6 +362,9 @@ class JointLimit(eqx.Module):
     _regroup: ClassVar[bool] = True
     # whether a large batch's tangent runs in pieces (see ``_tangent_in_pieces``; where measured faster)
     _tangent_pieces: ClassVar[bool] = False
+    # whether those pieces reuse the value's Newton multipliers (see ``_piecewise_tangent_jvp``):
+    # only where every projection of ``_clamp`` is traced at its top level (no loop around it)
+    _given_multipliers: ClassVar[bool] = False
 
     def _clamp(self, q: Array) -> Array:  # canonical unit q (..., 4) -> admissible (..., 4)
         raise NotImplementedError
@@ -519,8 +530,14 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     computation keeps its 30.5 MB, mrp 142 -> 82). Forward mode pays a recompute of each piece's
     forward values: EllipticCylinder 230 -> 322. Hinge (6 -> 38), EulerBox (199 -> 274) and
     Ellipsoid (122 -> 135) were slower in pieces and stay whole (``_tangent_pieces``), and the hulls
-    run GJK in chunks of their own (the other way round). CPU only: on a GPU the allocator pools
-    its buffers and one piece would not fill the device. experiments/PERFORMANCE.md: "Gradients of large batches"."""
+    run GJK in chunks of their own (the other way round). SwingTwist's pieces take the Newton
+    multipliers t* of the value's projection (``_given_multipliers``; recorded while the value is
+    traced, :func:`~jaxlimits._projection.recorded_multipliers`), so their recomputed forward
+    values skip the Newton loop: the same t*, the same values and gradients, bit for bit
+    (PERFORMANCE.md has the A/B). EllipticCylinder's projections run inside its loop over
+    the antipodes, where a recorded t* would be the loop body's tracer: it solves. CPU only: on
+    a GPU the allocator pools its buffers and one piece would not fill the device.
+    experiments/PERFORMANCE.md: "Gradients of large batches"."""
     m = _pieces(q.shape[0], math.prod(q.shape[1:-1])) if limit._tangent_pieces else 1
     if m == 1 or jax.default_backend() != "cpu":
         return fn(limit, q)
@@ -540,12 +557,18 @@ def _piecewise_tangent_jvp(fn, m, primals, tangents):
     dleaves = jax.tree_util.tree_leaves(dlimit, is_leaf=_is_zero)
     live = [i for i, t in enumerate(dleaves) if not _is_zero(t)]  # the limit's numbers with tangents
     q_live = not _is_zero(dq)
-    out = fn(limit, q)
+    # The value's Newton multipliers, recorded while it is traced, go to the pieces, which then
+    # take no Newton step (where the limit allows it: _given_multipliers; a t* that does not
+    # have the batch's rows, none expected, leaves the pieces to solve)
+    with recorded_multipliers() if limit._given_multipliers else contextlib.nullcontext([]) as ts:
+        out = fn(limit, q)
     if not live and not q_live:
         return out, jnp.zeros_like(out)
+    if any(t.shape[:1] != q.shape[:1] for t in ts):
+        ts = []
 
     def piece(xs):  # one piece's tangent, along the arguments that have one (dx: None if q's is zero)
-        x, dx = xs
+        x, dx, tx = xs
 
         def f(*args):
             ls = list(leaves)
@@ -555,10 +578,11 @@ def _piecewise_tangent_jvp(fn, m, primals, tangents):
 
         primals = ([x] if q_live else []) + [leaves[i] for i in live]
         tangents = ([dx] if q_live else []) + [dleaves[i] for i in live]
-        return jax.jvp(f, primals, tangents)[1]
+        with given_multipliers(tx):
+            return jax.jvp(f, primals, tangents)[1]
 
     split = lambda a: a.reshape((m, a.shape[0] // m) + a.shape[1:])  # noqa: E731
-    d = jax.lax.map(jax.checkpoint(piece), (split(q), split(dq) if q_live else None))
+    d = jax.lax.map(jax.checkpoint(piece), (split(q), split(dq) if q_live else None, [split(t) for t in ts]))
     return out, d.reshape(q.shape[:1] + d.shape[2:])
 
 
@@ -808,6 +832,7 @@ class _SwingTwistBase(JointLimit):
     order: str = eqx.field(static=True)
     _event_ndims: ClassVar[dict[str, int]] = {"twist": 1, "frame": 1}
     _tangent_pieces: ClassVar[bool] = True  # see _tangent_in_pieces
+    _given_multipliers: ClassVar[bool] = True
 
     def _project_swing(self, u: Array) -> Array:  # (..., 2) in ``space`` -> admissible (..., 2)
         raise NotImplementedError
@@ -826,6 +851,12 @@ class _SwingTwistBase(JointLimit):
         # component cotangents, element by element (A/B at 262144 f32: clamp+VJP 136 -> 108 ns;
         # qvec and mrp unchanged)
         s = tuple(_stored_tangent(x) for x in s)
+        if multipliers_given():
+            # In a piece of a tangent that takes the value's Newton multipliers there is no Newton
+            # loop, whose inputs XLA stored: the swing is stored instead. Without it, forward
+            # mode's (n, 2) tangent fusion re-read q and recomputed the swing per element (A/B
+            # at 10^6 float32, jax.jvp of the qvec clamp: 187 -> 233 ns; stored: 186).
+            s = tuple(_stored(x, jax.lax.stop_gradient(x)) for x in s)
         tw_sign = _sign_where(tw < 0, dtype)  # q canonical => tw >= 0; keep safe
         tl = self.twist.astype(dtype)
         twist = [None] * 4

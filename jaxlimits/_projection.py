@@ -42,8 +42,10 @@ differently, in each fusion that reads it. The tangent's one reciprocal that van
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -181,9 +183,11 @@ def _solve_loop(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _outside(p: tuple, r: tuple, t0: Array | None, n_steps: int) -> tuple[tuple, Array]:
-    """(c, t*), c_i = r_i² p_i / (r_i² + t*); t* = 0 for points inside."""
-    t = _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
+def _outside(p: tuple, r: tuple, t0: Array | None, n_steps: int | None) -> tuple[tuple, Array]:
+    """(c, t*), c_i = r_i² p_i / (r_i² + t*); t* = 0 for points inside. ``n_steps=None``:
+    ``t0`` is the solver's t* itself, from an earlier solve of the same problem (see
+    :func:`recorded_multipliers`), and no step is taken."""
+    t = t0 if n_steps is None else _solve([jnp.abs(x) for x in p], list(r), t0, n_steps)
     return tuple(ri * ri * pi * _shared(1 / (ri * ri + t)) for ri, pi in zip(r, p)), t
 
 
@@ -231,7 +235,11 @@ def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: in
     """
     if t0 is not None:
         t0 = jax.lax.stop_gradient(t0)
+    elif _MULTIPLIERS.given is not None:  # this problem was solved before: its t* (see below)
+        t0, n_steps = _MULTIPLIERS.take(jnp.broadcast_shapes(*(x.shape for x in p + r))), None
     c, t = _outside(tuple(p), tuple(r), t0, n_steps)
+    if n_steps is not None and t0 is None and _MULTIPLIERS.recorded is not None:
+        _MULTIPLIERS.recorded.append(jax.lax.stop_gradient(t))
     # Rounding can leave c an ulp outside; pull it radially onto the boundary. The scale is
     # 1 + O(eps) and is kept out of the derivative (the implicit tangent is already tangent).
     # Where both tests are close calls the two branches agree to an ulp (t = 0: c = p).
@@ -242,6 +250,55 @@ def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: in
     c = [jnp.where(valid, jnp.where(moved, ci * fix, pi), jnp.nan) for ci, pi in zip(c, p)]
     t = jnp.where(valid, jnp.where(t <= 0, 0, t), jnp.nan)  # no tangent at inside points
     return c, t
+
+
+class _Multipliers(threading.local):
+    """The solver's t* of the cold projections traced in a block (:func:`recorded_multipliers`),
+    and those given back to the same projections traced again (:func:`given_multipliers`)."""
+
+    recorded: list | None = None
+    given: list | None = None
+
+    def take(self, shape: tuple[int, ...]) -> Array:
+        if not self.given or self.given[0].shape != shape:
+            raise RuntimeError(f"given_multipliers: no recorded t* of shape {shape} for this projection "
+                               f"(left: {[t.shape for t in self.given]})")
+        return self.given.pop(0)
+
+
+_MULTIPLIERS = _Multipliers()
+
+
+def multipliers_given() -> bool:
+    """Whether the cold projections traced now take given t* (:func:`given_multipliers`)."""
+    return _MULTIPLIERS.given is not None
+
+
+@contextlib.contextmanager
+def recorded_multipliers():
+    """Within the block, each cold projection (``t0`` None) appends its solver's t* (stopped
+    gradient) to the list this yields, in the order they are traced. Only for code traced at the
+    block's own level: a projection traced inside a loop or a ``vmap`` would leak its tracer."""
+    prev, _MULTIPLIERS.recorded = _MULTIPLIERS.recorded, []
+    try:
+        yield _MULTIPLIERS.recorded
+    finally:
+        _MULTIPLIERS.recorded = prev
+
+
+@contextlib.contextmanager
+def given_multipliers(ts: list):
+    """Within the block, the cold projections take their t* from ``ts`` (what
+    :func:`recorded_multipliers` gave for the same computation, or a slice of each along
+    leading axes), in order, and run no Newton step: c, the inside test and the implicit
+    tangent follow from that t* as from the solver's. Every t* must be used."""
+    prev, _MULTIPLIERS.given = _MULTIPLIERS.given, list(ts) or None  # none given: solve as usual
+    try:
+        yield
+        if _MULTIPLIERS.given:
+            raise RuntimeError(f"given_multipliers: {len(_MULTIPLIERS.given)} recorded t* left unused")
+    finally:
+        _MULTIPLIERS.given = prev
 
 
 def _project(point: Array, radii: Array, t0: Array | None, n_steps: int | None, dim: int):

@@ -6,7 +6,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
+from helpers import eqns, fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -552,6 +552,12 @@ def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
         n_value = scan_lengths(jax.make_jaxpr(lambda l_, x: l_.clamp(x))(lim, q))
         n_grad = scan_lengths(jax.make_jaxpr(jax.grad(loss))(lim, q))
         assert (5 in n_grad) == in_pieces and 5 not in n_value, (kind, qb, pb, n_value, n_grad)
+        if in_pieces:
+            # SwingTwist's pieces take the value's Newton multipliers: no Newton loop (a scan of
+            # default_steps = 8) inside the pieces' scan; EllipticCylinder's solve their own
+            inner = [scan_lengths(e.params["jaxpr"]) for e in eqns(jax.make_jaxpr(jax.grad(loss))(lim, q))
+                     if e.primitive.name == "scan" and e.params["length"] == 5]
+            assert inner and all((jl.default_steps(2, q.dtype) in n) == (kind != "SwingTwist") for n in inner), inner
         if not in_pieces or kind != "SwingTwist":
             continue
         got = jax.jit(every)(lim, q)
