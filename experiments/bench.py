@@ -386,12 +386,66 @@ _NOT_KERNELS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast"
 _ITEMSIZE = {"f32": 4, "f64": 8, "s32": 4, "u32": 4, "s64": 8, "u64": 8, "pred": 1, "s8": 1, "u8": 1}
 
 
+# Elementwise work per output element of a kernel, by class (see _element_ops): what XLA's CPU
+# emitter evaluates for each element it writes. Not counted: data movement and no-ops
+# (reduce-precision at the type's own precision is the library's _shared, an identity).
+_OP_CLASS = {"divide": "divide", "sqrt": "sqrt", "rsqrt": "sqrt", "cbrt": "sqrt",
+             **{op: "transcendental" for op in ("exponential", "exponential-minus-one", "log", "log-plus-one",
+                                                "sine", "cosine", "tan", "atan2", "tanh", "power", "logistic",
+                                                "erf")}}
+_NOT_OPS = {"parameter", "constant", "bitcast", "broadcast", "reshape", "slice", "dynamic-slice",
+            "get-tuple-element", "tuple", "iota", "reduce-precision", "copy", "transpose", "concatenate", "pad"}
+_INSTR = re.compile(r"\s*(ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ([\w\-]+)\(([^)]*)\)(.*)$")
+
+
+def _elements(shape: str) -> int:
+    """The largest element count among the arrays of an HLO shape (a tuple's components)."""
+    return max([int(np.prod([int(d) for d in dims.split(",") if d] or [1]))
+                for dims in re.findall(r"\[([\d,]*)\]", shape)] or [1])
+
+
+def _element_ops(comps: dict, fused: str) -> dict[str, float]:
+    """Operations one run of the fusion computing ``fused`` evaluates per element of its output,
+    by class (``divide``, ``sqrt``, ``transcendental``, ``other``), counted on its optimized
+    HLO: each instruction in the cone of the root once. A root that concatenates (the stacked
+    output of several components) evaluates for each element only its own operand's cone, so
+    there the cones are counted per operand, weighted by the operand's share of the elements:
+    what they share is evaluated once per operand."""
+    ins, root = {}, None
+    for ln in comps[fused]:
+        m = _INSTR.match(ln)
+        if m:
+            ins[m.group(2)] = (m.group(4), re.findall(r"%([\w.\-]+)", m.group(5)), _elements(m.group(3)))
+            root = m.group(2) if m.group(1) else root
+    while ins[root][0] in ("bitcast", "reshape", "copy", "transpose") and ins[root][1]:
+        root = ins[root][1][0]
+
+    def cone(name, seen):
+        stack = [name]
+        while stack:
+            x = stack.pop()
+            if x in ins and x not in seen:
+                seen.add(x)
+                stack.extend(ins[x][1])
+        return seen
+
+    op, args, elems = ins[root]
+    parts = [(cone(a, set()), ins[a][2] / elems) for a in args] if op == "concatenate" else [(cone(root, set()), 1.0)]
+    out = {"divide": 0.0, "sqrt": 0.0, "transcendental": 0.0, "other": 0.0}
+    for names, share in parts:
+        for x in names:
+            if ins[x][0] not in _NOT_OPS:
+                out[_OP_CLASS.get(ins[x][0], "other")] += share
+    return out
+
+
 def _hlo_kernels(compiled) -> dict[str, dict]:
     """The kernels of a compiled CPU call, from its optimized HLO: every instruction of the entry
     computation and of while-loop bodies and conditions that is not bookkeeping (parameters,
     tuples, bitcasts, the loops themselves), as ``{name: {"op", "bytes", "in_loop"}}``, where
     ``bytes`` is the sizes of its operands and result (each read or written once: the memory
-    traffic of one pass; a kernel in a loop runs once per trip)."""
+    traffic of one pass; a kernel in a loop runs once per trip), and ``ops`` (fusions) the
+    operations it evaluates per output element (:func:`_element_ops`) times its element count."""
     text = re.sub(r"/\*.*?\*/", "", compiled.as_text())
     comps, loops = {}, set()
     for block in re.split(r"\n(?=\S)", text):
@@ -416,6 +470,10 @@ def _hlo_kernels(compiled) -> dict[str, dict]:
                 operands = re.findall(r"%([\w.\-]+)", args)
                 out[name] = {"op": op, "bytes": shapes[name] + sum(shapes.get(a, 0) for a in operands),
                              "in_loop": cname in loops}
+                called = re.search(r"calls=%([\w.\-]+)", ln)
+                if op == "fusion" and called and called.group(1) in comps:
+                    per = _element_ops(comps, called.group(1))
+                    out[name]["ops"] = {k: v * _elements(shape) for k, v in per.items()}
     return out
 
 
@@ -423,8 +481,11 @@ def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
     """XLA's kernels of the jitted ``fn(*args)`` for ``n`` rotations and their time, from a
     ``jax.profiler`` trace of ``reps`` calls (XLA's CPU runtime records one event per kernel run,
     named after its HLO instruction, spanning its partitions on the worker threads): per kernel
-    ns per rotation per call, runs per call (a loop's trips) and the bytes one run moves;
-    ``kernel_ns`` their sum (the loops' own bookkeeping left out), ``wall_ns`` the calls' time."""
+    ns per rotation per call, runs per call (a loop's trips), the bytes one run moves and the
+    operations it evaluates, per rotation (``ops_per_rotation``: divides, square roots,
+    transcendentals, other elementwise ops; :func:`_element_ops`); ``kernel_ns`` their sum (the
+    loops' own bookkeeping left out), ``wall_ns`` the calls' time, ``ops_per_rotation`` the
+    call's operations per rotation, loops' trips counted."""
     f = jax.jit(fn).lower(*args).compile()  # the executable whose HLO is read is the one traced
     kernels = _hlo_kernels(f)
     jax.block_until_ready(f(*args))
@@ -443,12 +504,16 @@ def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
         r["ns"] += e["dur"] * 1e3 / reps / n
         r["runs"] += 1
     for name, r in rows.items():
+        ops = kernels[name].get("ops", {})
+        r["ops_per_rotation"] = {k: v / n for k, v in ops.items()}
         r.update(runs=r["runs"] / reps, op=kernels[name]["op"], bytes_per_rotation=kernels[name]["bytes"] / n,
                  in_loop=kernels[name]["in_loop"])
     rows = sorted(rows.values(), key=lambda r: -r["ns"])
     return {"n": n, "kernels": len(kernels), "kernels_in_loops": sum(k["in_loop"] for k in kernels.values()),
             "kernel_ns": sum(r["ns"] for r in rows), "wall_ns": wall / reps / n * 1e9,
             "bytes_per_rotation": sum(r["bytes_per_rotation"] * r["runs"] for r in rows),
+            "ops_per_rotation": {k: sum(r["ops_per_rotation"].get(k, 0) * r["runs"] for r in rows)
+                                 for k in ("divide", "sqrt", "transcendental", "other")},
             "rows": rows}
 
 
@@ -659,13 +724,15 @@ def main(argv=None):
           "(in loops), their time and the call's, ns per rotation, bytes one run of each moves per rotation "
           "(operands + result, loops' trips counted); then the slowest kernels, ns / bytes per rotation")
     print(f"{'allocator':<9} {'call':<9} {'kernels':>7} {'loops':>5} {'kern ns':>7} {'wall ns':>7} {'B/rot':>6} "
-          "| slowest")
+          f"{'ops/rot: div':>12} {'sqrt':>5} {'other':>6} | slowest")
     for alloc_name, pr in prof.items():
         for call in ("floor", "clamp", "clamp+VJP"):
             p = pr[call]
             top = ", ".join(f"{r['kernel']} {r['ns']:.1f}/{r['bytes_per_rotation']:.0f}" for r in p["rows"][:3])
+            o = p["ops_per_rotation"]
             print(f"{alloc_name:<9} {call:<9} {p['kernels']:7d} {p['kernels_in_loops']:5d} {p['kernel_ns']:7.1f} "
-                  f"{p['wall_ns']:7.1f} {p['bytes_per_rotation']:6.0f} | {top}")
+                  f"{p['wall_ns']:7.1f} {p['bytes_per_rotation']:6.0f} {o['divide']:12.1f} {o['sqrt']:5.1f} "
+                  f"{o['other']:6.0f} | {top}")
     print("\nsingle-rotation latency, µs (jitted, dispatch included): limit baked in (jit(lim.clamp)) / "
           "limit as a jit argument")
     print(f"{'limit':<30} {'dtype':>7} {'flops':>6} {'default':>8} {'def. arg':>8} {'sync':>8} {'sync arg':>8}")

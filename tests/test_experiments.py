@@ -87,6 +87,12 @@ def test_bench_quick():
         assert fl["kernels"] == len(fl["rows"]) == 1 and fl["bytes_per_rotation"] == 32
         assert 1 < cl["kernels"] < vj["kernels"] and cl["kernels_in_loops"] >= 1
         assert max(r["runs"] for r in cl["rows"]) == jl.default_steps(2, np.float32)
+        # operations per rotation from the HLO: the floor's 4 multiplies; the clamp's Newton
+        # steps have 5 divides and 3 square roots each (2D, three transforms), and more besides
+        assert fl["ops_per_rotation"] == {"divide": 0, "sqrt": 0, "transcendental": 0, "other": 4}
+        steps = jl.default_steps(2, np.float32)
+        assert cl["ops_per_rotation"]["divide"] > 5 * steps and cl["ops_per_rotation"]["sqrt"] > 3 * steps
+        assert vj["ops_per_rotation"]["other"] > cl["ops_per_rotation"]["other"] > 0
         for p in (fl, cl, vj):
             assert p["rows"] and all(r["ns"] > 0 and r["runs"] >= 1 for r in p["rows"])
             assert p["kernel_ns"] == pytest.approx(sum(r["ns"] for r in p["rows"])) and p["wall_ns"] > 0
