@@ -533,8 +533,9 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     run GJK in chunks of their own (the other way round). SwingTwist's pieces take the Newton
     multipliers t* of the value's projection (``_given_multipliers``; recorded while the value is
     traced, :func:`~jaxlimits._projection.recorded_multipliers`), so their recomputed forward
-    values skip the Newton loop: the same t*, the same values and gradients, bit for bit
-    (PERFORMANCE.md has the A/B). EllipticCylinder's projections run inside its loop over
+    values skip the Newton loop: the same t*, so the same values and gradients (bit for bit in
+    the A/B in PERFORMANCE.md; to rounding where the stored swing moves XLA's fusions: 1.8e-7
+    relative in float32 with a frame and the limit's gradients). EllipticCylinder's projections run inside its loop over
     the antipodes, where a recorded t* would be the loop body's tracer: it solves. CPU only: on
     a GPU the allocator pools its buffers and one piece would not fill the device.
     experiments/PERFORMANCE.md: "Gradients of large batches"."""
