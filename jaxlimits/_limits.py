@@ -535,10 +535,10 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     traced, :func:`~jaxlimits._projection.recorded_multipliers`), so their recomputed forward
     values skip the Newton loop: the same t*, so the same values and gradients (bit for bit in
     the A/B in PERFORMANCE.md; to rounding where the stored swing moves XLA's fusions: 1.8e-7
-    relative in float32 with a frame and the limit's gradients). EllipticCylinder's projections run inside its loop over
-    the antipodes, where a recorded t* would be the loop body's tracer: it solves. CPU only: on
-    a GPU the allocator pools its buffers and one piece would not fill the device.
-    experiments/PERFORMANCE.md: "Gradients of large batches"."""
+    relative in float32 with a frame and the limit's gradients). EllipticCylinder's projections
+    run inside its loop over the antipodes, where a recorded t* would be the loop body's tracer:
+    it solves. CPU only: on a GPU the allocator pools its buffers and one piece would not fill
+    the device. experiments/PERFORMANCE.md: "Gradients of large batches"."""
     m = _pieces(q.shape[0], math.prod(q.shape[1:-1])) if limit._tangent_pieces else 1
     if m == 1 or jax.default_backend() != "cpu":
         return fn(limit, q)

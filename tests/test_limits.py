@@ -550,12 +550,13 @@ def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
 
         monkeypatch.setattr(L, "_PIECE", 16)
         n_value = scan_lengths(jax.make_jaxpr(lambda l_, x: l_.clamp(x))(lim, q))
-        n_grad = scan_lengths(jax.make_jaxpr(jax.grad(loss))(lim, q))
+        grad_jaxpr = jax.make_jaxpr(jax.grad(loss))(lim, q)
+        n_grad = scan_lengths(grad_jaxpr)
         assert (5 in n_grad) == in_pieces and 5 not in n_value, (kind, qb, pb, n_value, n_grad)
         if in_pieces:
             # SwingTwist's pieces take the value's Newton multipliers: no Newton loop (a scan of
             # default_steps = 8) inside the pieces' scan; EllipticCylinder's solve their own
-            inner = [scan_lengths(e.params["jaxpr"]) for e in eqns(jax.make_jaxpr(jax.grad(loss))(lim, q))
+            inner = [scan_lengths(e.params["jaxpr"]) for e in eqns(grad_jaxpr)
                      if e.primitive.name == "scan" and e.params["length"] == 5]
             assert inner and all((jl.default_steps(2, q.dtype) in n) == (kind != "SwingTwist") for n in inner), inner
         if not in_pieces or kind != "SwingTwist":
