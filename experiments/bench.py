@@ -395,13 +395,19 @@ _OP_CLASS = {"divide": "divide", "sqrt": "sqrt", "rsqrt": "sqrt", "cbrt": "sqrt"
                                                 "erf")}}
 _NOT_OPS = {"parameter", "constant", "bitcast", "broadcast", "reshape", "slice", "dynamic-slice",
             "get-tuple-element", "tuple", "iota", "reduce-precision", "copy", "transpose", "concatenate", "pad"}
+_OP_KINDS = ("divide", "sqrt", "transcendental", "other")
+# one HLO instruction: ROOT, name, shape, opcode, operands, the rest (attributes)
 _INSTR = re.compile(r"\s*(ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ([\w\-]+)\(([^)]*)\)(.*)$")
+
+
+def _size(dims: str) -> int:
+    """Element count of an HLO array's dimensions ``"d0,d1,..."`` (1 for a scalar)."""
+    return int(np.prod([int(d) for d in dims.split(",") if d] or [1]))
 
 
 def _elements(shape: str) -> int:
     """The largest element count among the arrays of an HLO shape (a tuple's components)."""
-    return max([int(np.prod([int(d) for d in dims.split(",") if d] or [1]))
-                for dims in re.findall(r"\[([\d,]*)\]", shape)] or [1])
+    return max([_size(dims) for dims in re.findall(r"\[([\d,]*)\]", shape)] or [1])
 
 
 def _element_ops(comps: dict, fused: str) -> dict[str, float]:
@@ -431,7 +437,7 @@ def _element_ops(comps: dict, fused: str) -> dict[str, float]:
 
     op, args, elems = ins[root]
     parts = [(cone(a, set()), ins[a][2] / elems) for a in args] if op == "concatenate" else [(cone(root, set()), 1.0)]
-    out = {"divide": 0.0, "sqrt": 0.0, "transcendental": 0.0, "other": 0.0}
+    out = dict.fromkeys(_OP_KINDS, 0.0)
     for names, share in parts:
         for x in names:
             if ins[x][0] not in _NOT_OPS:
@@ -460,17 +466,17 @@ def _hlo_kernels(compiled) -> dict[str, dict]:
         if not (cname.startswith("ENTRY") or cname in loops):
             continue
         for ln in lines:
-            m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\(.*?\)|\S+) ([\w\-]+)\(([^)]*)\)", ln)
+            m = _INSTR.match(ln)
             if not m:
                 continue
-            name, shape, op, args = m.groups()
-            shapes[name] = sum(_ITEMSIZE.get(t, 4) * int(np.prod([int(d) for d in dims.split(",") if d] or [1]))
+            _, name, shape, op, args, attrs = m.groups()
+            shapes[name] = sum(_ITEMSIZE.get(t, 4) * _size(dims)
                                for t, dims in re.findall(r"\b([a-z]+\d*)\[([\d,]*)\]", shape))
             if op not in _NOT_KERNELS:
                 operands = re.findall(r"%([\w.\-]+)", args)
                 out[name] = {"op": op, "bytes": shapes[name] + sum(shapes.get(a, 0) for a in operands),
                              "in_loop": cname in loops}
-                called = re.search(r"calls=%([\w.\-]+)", ln)
+                called = re.search(r"calls=%([\w.\-]+)", attrs)
                 if op == "fusion" and called and called.group(1) in comps:
                     per = _element_ops(comps, called.group(1))
                     out[name]["ops"] = {k: v * _elements(shape) for k, v in per.items()}
@@ -513,7 +519,7 @@ def kernel_profile(fn, args, n: int, reps: int = 5) -> dict:
             "kernel_ns": sum(r["ns"] for r in rows), "wall_ns": wall / reps / n * 1e9,
             "bytes_per_rotation": sum(r["bytes_per_rotation"] * r["runs"] for r in rows),
             "ops_per_rotation": {k: sum(r["ops_per_rotation"].get(k, 0) * r["runs"] for r in rows)
-                                 for k in ("divide", "sqrt", "transcendental", "other")},
+                                 for k in _OP_KINDS},
             "rows": rows}
 
 

@@ -235,7 +235,7 @@ def _project_parts(p: list[Array], r: list[Array], t0: Array | None, n_steps: in
     """
     if t0 is not None:
         t0 = jax.lax.stop_gradient(t0)
-    elif _MULTIPLIERS.given is not None:  # this problem was solved before: its t* (see below)
+    elif multipliers_given():  # this problem was solved before: its t* (see below)
         t0, n_steps = _MULTIPLIERS.take(jnp.broadcast_shapes(*(x.shape for x in p + r))), None
     c, t = _outside(tuple(p), tuple(r), t0, n_steps)
     if n_steps is not None and t0 is None and _MULTIPLIERS.recorded is not None:
