@@ -6,9 +6,10 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import eqns, fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
+from helpers import all_seqs, eqns, fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
 import jaxlimits as jl
 from experiments.problems import KINDS, make_limit
@@ -340,6 +341,66 @@ def test_euler_box_derivatives_forward_reverse_and_limits(seq):
     fd = fd_jacobian(f, np.asarray(x))
     np.testing.assert_allclose(jr[rows], fd[rows], rtol=1e-5, atol=1e-6)
     assert np.abs(jr[rows][:, 96:]).max() > 0.1  # some rows clamped to a limit
+
+
+def _clamp_circle_ref(theta, lo, hi):
+    """NumPy float64 clamp of angles on the circle to the arc [lo, hi], the nearest end by angle
+    (EulerBox's documented rule for the first and third angles)."""
+    d = np.mod(theta - lo, 2 * PI)
+    w = hi - lo
+    out = np.where(d - w < 2 * PI - d, hi, lo)
+    out = np.where(d <= w, lo + d, out)
+    return np.where((theta >= lo) & (theta <= hi), theta, out)
+
+
+@pytest.mark.filterwarnings("ignore:Gimbal lock")
+@pytest.mark.parametrize("seq", all_seqs())
+def test_euler_box_clamp_against_scipy(seq, dtype):
+    # Independent reference: SciPy's as_euler (float64), each angle clamped by EulerBox's rule,
+    # from_euler. Rotations sampled uniformly and from Euler triples next to every face of the
+    # box (inside and outside by 1e-6 .. 0.3 rad) and next to ±π for the first and third angles;
+    # boxes with arcs under and over π and limits at ±π. Rotations within 1e-2 rad of gimbal
+    # lock are left out (there the first and third angles are ill-conditioned: eps / distance)
+    # and so are angles within 1e-3 of the point opposite an arc's midpoint (the tie).
+    rng = np.random.default_rng(sum(map(ord, seq)))
+    proper = seq[0].lower() == seq[2].lower()
+    mid_lo, mid_hi = (0.0, PI) if proper else (-PI / 2, PI / 2)
+    boxes = [([-1.0, mid_lo + 0.3, -2.5], [0.8, mid_hi - 0.4, 2.9]),
+             ([-PI, mid_lo, 0.5], [PI, mid_lo + 0.7, 1.0]),
+             ([2.0, mid_hi - 0.2, -PI], [3.0, mid_hi, -2.0])]
+    for lo, hi in boxes:
+        lo, hi = np.array(lo), np.array(hi)
+        e = [Rotation.random(400, random_state=rng).as_euler(seq)]
+        for i in range(3):
+            for end in (lo[i], hi[i]):
+                t = np.tile(rng.uniform(lo, hi), (60, 1))
+                t[:, i] = end + rng.choice([-1, 1], 60) * 10 ** rng.uniform(-6, np.log10(0.3), 60)
+                e.append(t)
+        t = rng.uniform(lo, hi, (60, 3))
+        t[:, 0], t[:, 2] = rng.choice([-1, 1], (2, 60)) * (PI - 10 ** rng.uniform(-6, -1, (2, 60)))
+        e.append(t)
+        e = np.concatenate(e)
+        e[:, 1] = np.clip(e[:, 1], mid_lo, mid_hi)
+        e = Rotation.from_euler(seq, e).as_euler(seq)  # SciPy's own triple of each rotation
+        q = np.roll(Rotation.from_euler(seq, e).as_quat(), 1, -1)
+        lock = np.minimum(np.abs(e[:, 1] - mid_lo), np.abs(e[:, 1] - mid_hi)) < 1e-2
+        tie = np.zeros(len(e), bool)
+        for i in (0, 2):
+            opp = np.mod(e[:, i] - (lo[i] + hi[i]) / 2, 2 * PI) - PI  # e - (midpoint + π), wrapped
+            tie |= (np.abs(opp) < 1e-3) & (hi[i] - lo[i] < 2 * PI)
+        keep = ~lock & ~tie
+        ref_e = e.copy()
+        for i in (0, 2):
+            ref_e[:, i] = _clamp_circle_ref(e[:, i], lo[i], hi[i])
+        ref_e[:, 1] = np.clip(e[:, 1], lo[1], hi[1])
+        ref = np.roll(Rotation.from_euler(seq, ref_e).as_quat(), 1, -1)
+        lim = jl.EulerBox(lo, hi, seq)
+        got = np.asarray(_CLAMP(lim, jnp.asarray(q, dtype)), np.float64)
+        err = quat_close_up_to_sign(got, ref)[keep]
+        assert keep.sum() > 600
+        assert np.all(np.isfinite(got))
+        assert (quat_close_up_to_sign(ref, q) > 1e-3)[keep].sum() > 200  # many are moved
+        assert err.max() <= (1e-5 if dtype == np.float32 else 1e-13), (seq, lo, hi, err.max())
 
 
 def test_bad_input_errors():
