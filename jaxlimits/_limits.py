@@ -38,8 +38,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._gjk import Polytope, _chunked_whole_derivative, _columns, _stopping_query, project_convex
 from ._maps import (
+    _euler_half_vectors,
     _euler_layout,
-    _euler_parts,
     _euler_quat,
     _euler_quat_tangent,
     _euler_tangent,
@@ -79,7 +79,7 @@ from ._quaternion import (
 )
 from ._swing_twist import (
     _NAMED,
-    _clamp_angle,
+    _before,
     _clamp_half_angle,
     _comp,
     _decompose,
@@ -528,11 +528,12 @@ def _tangent_in_pieces(fn, limit: JointLimit, q: Array) -> Array:
     45.4, mrp 136.4 -> 50.4, expmap 125.4 -> 77.0, EllipticCylinder 401.6 -> 176.1 (value and
     gradient 121.8 -> 66.1 ... 388 -> 332; with the value returned as well, whose whole-batch
     computation keeps its 30.5 MB, mrp 142 -> 82). Forward mode pays a recompute of each piece's
-    forward values: EllipticCylinder 230 -> 322. Hinge (6 -> 38), EulerBox (199 -> 274) and
-    Ellipsoid (122 -> 135) were slower in pieces and stay whole (``_tangent_pieces``), and the hulls
-    run GJK in chunks of their own (the other way round). SwingTwist's pieces take the Newton
-    multipliers t* of the value's projection (``_given_multipliers``; recorded while the value is
-    traced, :func:`~jaxlimits._projection.recorded_multipliers`), so their recomputed forward
+    forward values: EllipticCylinder 230 -> 322. Hinge (6 -> 38), EulerBox (199 -> 274; with its
+    trig-free clamp 104–112 -> 151–196) and Ellipsoid (122 -> 135) were slower in pieces and
+    stay whole (``_tangent_pieces``), and the hulls run GJK in chunks of their own (the other
+    way round). SwingTwist's pieces take the Newton multipliers t* of the value's projection
+    (``_given_multipliers``; recorded while the value is traced,
+    :func:`~jaxlimits._projection.recorded_multipliers`), so their recomputed forward
     values skip the Newton loop: the same t*, so the same values and gradients (bit for bit in
     the A/B in PERFORMANCE.md; to rounding where the stored swing moves XLA's fusions: 1.8e-7
     relative in float32 with a frame and the limit's gradients). EllipticCylinder's projections
@@ -755,27 +756,38 @@ def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: boo
     canonical), and what its derivative needs: the clamped half angles' cosines and sines, the
     masks where each angle is inside its range, the gimbal-lock masks.
 
-    ``store``: the cosines and sines stored once (``_materialized``), for the derivative, whose
-    forward and reverse passes read them in four more fusions (10^6 float64, clamp+VJP A/B:
-    271–277 -> 216–223 ns). Not in the plain forward pass, where it is slower in float32 (66 -> 95 ns)."""
-    e, lock0, lock_pi = _euler_parts([qn[..., i] for i in range(4)], _euler_layout(seq))
-    first, free0 = _clamp_angle(e[0], lower[..., 0], upper[..., 0])
-    mid = jnp.clip(e[1], lower[..., 1], upper[..., 1])
-    free1 = (e[1] >= lower[..., 1]) & (e[1] <= upper[..., 1])
-    third, free2 = _clamp_angle(e[2], lower[..., 2], upper[..., 2])
-    half = jnp.stack([first, mid, third], -1) / 2
-    c, s = jnp.cos(half), jnp.sin(half)
+    No angle is computed: the Euler triple's half-angle unit vectors come from
+    :func:`~jaxlimits._maps._euler_half_vectors`, the first and third are clamped on the circle
+    by :func:`clamp_half_angle`, the middle (a half angle in [-π/4, π/2]) is clipped by the
+    same sign test, and the output is the product of the three elementary quaternions. Only the
+    limits' own sines and cosines are taken. A/B against the atan2 / mod / sin / cos form, 10^6
+    rotations, ns per rotation (separate processes, mmap off, best of 5): float32 clamp 78–83
+    -> 18–20, clamp+VJP 207–211 -> 101–116, jax.jvp 142–154 -> 72–79; float64 clamp 120–123 ->
+    85–94, clamp+VJP 279–303 -> 197–213. The results agree to rounding (SciPy reference test).
+
+    ``store``: the cosines and sines written out once (:func:`_stacked`), for the derivative,
+    whose forward and reverse passes read them in several fusions."""
+    c, s, lock0, lock_pi = _euler_half_vectors([qn[..., i] for i in range(4)], _euler_layout(seq))
+    c[0], s[0], free0 = _clamp_half_angle(c[0], s[0], lower[..., 0], upper[..., 0])
+    c[2], s[2], free2 = _clamp_half_angle(c[2], s[2], lower[..., 2], upper[..., 2])
+    # the middle clipped in half angles (within [-π/4, π/2]), compared as clamp_half_angle does
+    mid = jnp.stack(jnp.broadcast_arrays(lower[..., 1], upper[..., 1]), axis=-1) / 2
+    mc, ms = _limit_constant(jnp.cos(mid)), _limit_constant(jnp.sin(mid))
+    below = _before(c[1], s[1], mc[..., 0], ms[..., 0])
+    above = _before(mc[..., 1], ms[..., 1], c[1], s[1])
+    free1 = ~(below | above)
+    c[1] = jnp.where(below, mc[..., 0], jnp.where(above, mc[..., 1], c[1]))
+    s[1] = jnp.where(below, ms[..., 0], jnp.where(above, ms[..., 1], s[1]))
     if store:
-        c, s = _materialized(c), _materialized(s)
-    c, s = [c[..., n] for n in range(3)], [s[..., n] for n in range(3)]
-    return jnp.stack(_euler_quat(c, s, seq), -1), (c, s, (free0, free1, free2), lock0, lock_pi)
+        c, s = (jnp.unstack(_stacked(*x), axis=-1) for x in (c, s))
+    return _stacked(*_euler_quat(c, s, seq)), (c, s, (free0, free1, free2), lock0, lock_pi)
 
 
 def _euler_box_out(q: Array, lower: Array, upper: Array, seq: str, store: bool = False) -> tuple[Array, tuple]:
     """``EulerBox.clamp`` and the auxiliaries of :func:`_euler_box_parts`, plus the valid mask."""
     qn = _prepare(q)
     out, aux = _euler_box_parts(qn, lower, upper, seq, store)
-    return _nan_where_invalid(qn, quat_canonical(out)), aux + (~jnp.isnan(qn[..., 0]),)
+    return _canonical_output(qn, out), aux + (~jnp.isnan(qn[..., 0]),)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -786,12 +798,16 @@ def _euler_box_clamp(q: Array, lower: Array, upper: Array, seq: str) -> Array:
     (:func:`_euler_tangent`: three planar-angle derivatives), with no normalization's; each is
     kept where the angle is inside its range (0 where clamped); the output's is
     :func:`_euler_quat_tangent` (``½ (0, ω) ⊗ out + ½ out ⊗ (0, dθ u)``), linear in the output,
-    so the canonical sign carries over. The angle tangents are stored once (``_materialized``)
-    before the output's stack: XLA otherwise re-evaluated them, and in reverse mode their
-    cotangents, inside each output component's scalar code. Against autodiff through the
-    normalization, ``atan2``s, stacks and slices (A/B, 10^6 rotations, clamp+VJP, with the
-    stored cosines and sines of :func:`_euler_box_parts`): float32 204–216 -> 146–176 ns,
-    float64 354–367 -> 216–223 ns.
+    so the canonical sign carries over. The angle tangents are written out once
+    (:func:`_stacked`) before the output's stack: XLA otherwise re-evaluated them, and in
+    reverse mode their cotangents, inside each output component's scalar code. Against autodiff
+    through the normalization, ``atan2``s, stacks and slices (A/B, 10^6 rotations, clamp+VJP,
+    with the stored cosines and sines of :func:`_euler_box_parts`): float32 204–216 -> 146–176
+    ns, float64 354–367 -> 216–223 ns (with the atan2 form of the clamp). ``_stacked`` rather
+    than ``_materialized`` for the three stores (an identity product, which XLA now runs as a
+    single-threaded YNNPACK kernel: ~17 ns per rotation for an ``(n, 3)`` array; in-process A/B
+    with ``jax.clear_caches()`` between the builds, 10^6 float32: clamp+VJP 150–176 -> 102–109,
+    jax.jvp 126–136 -> 75–80).
     """
     return _euler_box_out(q, lower, upper, seq)[0]
 
@@ -813,10 +829,10 @@ def _euler_box_q_tangent(q, dq, out, aux, seq):
     d_angles = _euler_tangent(qc, jnp.unstack(dq, axis=-1), lock0, lock_pi, _euler_layout(seq))
     # zeros, not products with a 0 mask: no NaN of an invalid row meets the cotangent
     d_angles = [jnp.where(f & valid, t, 0) for f, t in zip(free, d_angles)]
-    d_angles = jnp.unstack(_materialized(jnp.stack(d_angles, -1)), axis=-1)
+    d_angles = jnp.unstack(_stacked(*d_angles), axis=-1)
     outc = [jnp.where(valid, out[..., i], 0) for i in range(4)]
     tan = _euler_quat_tangent(outc, c, s, d_angles, seq)
-    return jnp.stack([jnp.where(valid, t, 0) for t in tan], -1)
+    return _stacked(*[jnp.where(valid, t, 0) for t in tan])
 
 
 # ----------------------------------------------------------------------------- swing-twist

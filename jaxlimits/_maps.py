@@ -345,23 +345,84 @@ def _euler_assemble(half_sum, half_diff, middle, lock0, lock_pi, layout) -> list
     return angles
 
 
+def _euler_norms(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array, Array, Array]:
+    """(|(a, b)|, |(c, d)|, and the gimbal-lock masks at middle 0 and at middle π (Tait-Bryan:
+    -π/2 and π/2)) of :func:`_euler_abcd`'s combinations."""
+    # two-argument hypots, not a norm over a stack: reverse mode would zero-pad each slice
+    n_ab = _safe_sqrt(a * a + b * b)
+    n_cd = _safe_sqrt(c * c + d * d)
+    eps = _eps(a.dtype)
+    lock0 = n_cd <= eps * n_ab
+    lock_pi = (n_ab <= eps * n_cd) & ~lock0
+    return n_ab, n_cd, lock0, lock_pi
+
+
 def _euler_parts(c: list, layout) -> tuple[list, Array, Array]:
     """:func:`quat_to_euler` of the unit quaternion given as 4 components: (the 3 angles, the
     gimbal-lock masks at middle 0 and at middle π (Tait-Bryan: -π/2 and π/2))."""
     a, b, c, d = _euler_abcd(c, layout)
-    # two-argument hypots, not a norm over a stack: reverse mode would zero-pad each slice
-    n_ab = _safe_sqrt(a * a + b * b)
-    n_cd = _safe_sqrt(c * c + d * d)
+    n_ab, n_cd, lock0, lock_pi = _euler_norms(a, b, c, d)
     middle = 2 * _safe_atan2(n_cd, n_ab)
-    eps = _eps(a.dtype)
-    lock0 = n_cd <= eps * n_ab
-    lock_pi = (n_ab <= eps * n_cd) & ~lock0
     half_sum = _safe_atan2(jnp.where(lock_pi, 0, b), jnp.where(lock_pi, 1, a))
     half_diff = _safe_atan2(jnp.where(lock0, 0, d), jnp.where(lock0, 1, c))
     angles = _euler_assemble(half_sum, half_diff, middle, lock0, lock_pi, layout)
     if not layout[1]:
         angles[1] = angles[1] - math.pi / 2
     return [_wrap_pi(x) for x in angles], lock0, lock_pi
+
+
+def _unit_or_one(x: Array, y: Array, n: Array, one: Array) -> tuple[Array, Array]:
+    """(x, y) / n, or (1, 0) where ``one`` (double where: n may be 0 there)."""
+    ok = ~one & (n > 0)
+    inv = 1 / jnp.where(ok, n, 1)
+    return jnp.where(ok, x * inv, 1), jnp.where(ok, y * inv, 0)
+
+
+def _half_vector(x: Array, y: Array) -> tuple[Array, Array]:
+    """(cos φ/2, sin φ/2) of the unit vector (x, y) = (cos φ, sin φ), φ in [-π, π] (so
+    cos φ/2 >= 0): r = sqrt((1 ± x)/2) >= 1/√2 (from 1 + x where x >= 0, 1 − x where x < 0:
+    no cancellation), the other component y / (2r). At φ = ±π (y = ±0) the result is (0, 1)."""
+    pos = x >= 0
+    r = jnp.sqrt(jnp.where(pos, 1 + x, 1 - x) / 2)
+    other = y / (2 * r)
+    return jnp.where(pos, r, jnp.abs(other)), jnp.where(pos, other, jnp.where(y < 0, -r, r))
+
+
+def _euler_half_vectors(c: list, layout) -> tuple[list, list, Array, Array]:
+    """The Euler triple of :func:`_euler_parts` (same conventions, gimbal lock and wrap into
+    [-π, π]) as its half angles' unit vectors, without an angle: ``(cos θ_n/2 (3), sin θ_n/2
+    (3), lock0, lock_pi)``, cos >= 0 for the first and third angles.
+
+    With h_s = (a, b)/|(a, b)| and h_d = (c, d)/|(c, d)| the unit vectors of the half-sum and
+    half-difference, the first and third angles are those of the complex products h_s·h̄_d and
+    h_s·h_d (at gimbal lock h_s² or h̄_d², h_d² and 1), a Tait-Bryan sign a conjugate; their
+    half angles in [-π/2, π/2] follow from :func:`_half_vector`. The middle half angle is that
+    of (|(a, b)|, |(c, d)|), whose norm is |q| (proper sequences) or √2·|q| (Tait-Bryan, whose
+    offset of -π/4 is a rotation of the vector). On XLA's CPU backend each atan2, sin or cos
+    costs ~20 ns per float32 element (EulerBox's clamp: 13 of them, ~70 ns per rotation)."""
+    extrinsic, symmetric, _, sign = layout
+    a, b, cc, d = _euler_abcd(c, layout)
+    n_ab, n_cd, lock0, lock_pi = _euler_norms(a, b, cc, d)
+    hs = _unit_or_one(a, b, n_ab, lock_pi)
+    hd = _unit_or_one(cc, d, n_cd, lock0)
+    mul = lambda u, v: (u[0] * v[0] - u[1] * v[1], u[0] * v[1] + u[1] * v[0])  # noqa: E731
+    conj = lambda u: (u[0], -u[1])  # noqa: E731
+    first_i, third_i = (0, 2) if extrinsic else (2, 0)
+    regular = [None, None, None]
+    regular[first_i], regular[third_i] = mul(hs, conj(hd)), mul(hs, hd)
+    lock = lock0 | lock_pi
+    hd_l = conj(hd) if extrinsic else hd
+    locked_first = tuple(jnp.where(lock0, x, y) for x, y in zip(mul(hs, hs), mul(hd_l, hd_l)))
+    full = [tuple(jnp.where(lock, x, y) for x, y in zip(locked_first, regular[0])),
+            tuple(jnp.where(lock, x, y) for x, y in zip((1, 0), regular[2]))]
+    if not symmetric and sign < 0:
+        full[third_i // 2] = conj(full[third_i // 2])
+    (c0, s0), (c2, s2) = (_half_vector(*u) for u in full)
+    if symmetric:
+        c1, s1 = n_ab, n_cd
+    else:  # rotated by -π/4 and divided by √2: ((n_ab + n_cd) / 2, (n_cd − n_ab) / 2)
+        c1, s1 = (n_ab + n_cd) / 2, (n_cd - n_ab) / 2
+    return [c0, c1, c2], [s0, s1, s2], lock0, lock_pi
 
 
 def _euler_tangent(c: list, dc: list, lock0: Array, lock_pi: Array, layout) -> list:

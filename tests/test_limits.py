@@ -733,3 +733,18 @@ def test_package_ships_its_type_marker():
     import importlib.resources
 
     assert importlib.resources.files("jaxlimits").joinpath("py.typed").is_file()
+
+
+def test_euler_box_takes_no_angle_per_rotation():
+    # EulerBox works on half-angle unit vectors: in the clamp and its gradient, no atan2, sin,
+    # cos or mod runs on a per-rotation array (only on the limits' own numbers), which on XLA's
+    # CPU backend cost ~20 ns per float32 element each
+    lim = jl.EulerBox.from_degrees([-60, -40, -70], [60, 40, 70], "zyx")
+    q = jnp.asarray(random_quats(64, seed=9), jnp.float32)
+    slow = {"atan2", "sin", "cos", "rem", "tan", "asin", "acos"}
+    for f in (lambda x: lim.clamp(x), lambda x: jax.grad(lambda y: jnp.sum(lim.clamp(y) ** 3))(x)):
+        jx = jax.make_jaxpr(f)(q)
+        per_rotation = [e.primitive.name for e in eqns(jx) if e.primitive.name in slow
+                        and any(64 in getattr(v.aval, "shape", ()) for v in e.outvars)]
+        assert per_rotation == []
+        assert any(e.primitive.name in ("sin", "cos") for e in eqns(jx))  # the limits' own
