@@ -761,21 +761,34 @@ def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: boo
     by :func:`clamp_half_angle`, the middle (a half angle in [-π/4, π/2]) is clipped by the
     same sign test, and the output is the product of the three elementary quaternions. Only the
     limits' own sines and cosines are taken. A/B against the atan2 / mod / sin / cos form, 10^6
-    rotations, ns per rotation (separate processes, mmap off, best of 5): float32 clamp 78–83
-    -> 18–20, clamp+VJP 207–211 -> 101–116, jax.jvp 142–154 -> 72–79; float64 clamp 120–123 ->
-    85–94, clamp+VJP 279–303 -> 197–213. The results agree to rounding (SciPy reference test).
+    rotations, ns per rotation, medians of 5 rounds in separate processes, mmap off: float32
+    clamp 84–95 -> 30–37, clamp+VJP 201–240 -> 98–114, jax.jvp 147–182 -> 74–93; float64 clamp
+    122–128 -> 102–112, clamp+VJP 307–322 -> 189–192; default allocator, float32: clamp 99 ->
+    55, clamp+VJP 220 -> 96; 10^4 float32: clamp 120 -> 34, clamp+VJP 393 -> 71. The results
+    agree to rounding (tests: the SciPy reference, fusion consistency).
 
     ``store``: the cosines and sines written out once (:func:`_stacked`), for the derivative,
     whose forward and reverse passes read them in several fusions."""
     c, s, lock0, lock_pi = _euler_half_vectors([qn[..., i] for i in range(4)], _euler_layout(seq))
-    c[0], s[0], free0 = _clamp_half_angle(c[0], s[0], lower[..., 0], upper[..., 0])
-    c[2], s[2], free2 = _clamp_half_angle(c[2], s[2], lower[..., 2], upper[..., 2])
+    # The first and third half vectors written out once (_stored) and each angle's choice made
+    # once (``once``): those vectors flip sign at an angle of ±π and the clamp's ends swap at a
+    # tie, so copies that XLA re-evaluated per fusion, rounding differently, mixed the components
+    # of different answers (clamped rotations off by up to 137° in
+    # tests/test_fusion_consistency.py). The middle's is continuous. (As one (n, 6) _stacked
+    # array instead, XLA added a transposing copy: clamp 25-28 -> 68-77 ns at 10^6 float32.)
+    like = jax.lax.stop_gradient(qn[..., 0])
+    c = [_stored(x, like) if i != 1 else x for i, x in enumerate(c)]
+    s = [_stored(x, like) if i != 1 else x for i, x in enumerate(s)]
+    c[0], s[0], free0 = _clamp_half_angle(c[0], s[0], lower[..., 0], upper[..., 0], once=True)
+    c[2], s[2], free2 = _clamp_half_angle(c[2], s[2], lower[..., 2], upper[..., 2], once=True)
     # the middle clipped in half angles (within [-π/4, π/2]), compared as clamp_half_angle does
     mid = jnp.stack(jnp.broadcast_arrays(lower[..., 1], upper[..., 1]), axis=-1) / 2
     mc, ms = _limit_constant(jnp.cos(mid)), _limit_constant(jnp.sin(mid))
     below = _before(c[1], s[1], mc[..., 0], ms[..., 0])
     above = _before(mc[..., 1], ms[..., 1], c[1], s[1])
-    free1 = ~(below | above)
+    k = _stored(jnp.where(below, 2, jnp.where(above, 1, 0)).astype(c[1].dtype), c[1])
+    below, above = k == 2, k == 1
+    free1 = k == 0
     c[1] = jnp.where(below, mc[..., 0], jnp.where(above, mc[..., 1], c[1]))
     s[1] = jnp.where(below, ms[..., 0], jnp.where(above, ms[..., 1], s[1]))
     if store:

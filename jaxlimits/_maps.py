@@ -381,11 +381,17 @@ def _unit_or_one(x: Array, y: Array, n: Array, one: Array) -> tuple[Array, Array
 def _half_vector(x: Array, y: Array) -> tuple[Array, Array]:
     """(cos φ/2, sin φ/2) of the unit vector (x, y) = (cos φ, sin φ), φ in [-π, π] (so
     cos φ/2 >= 0): r = sqrt((1 ± x)/2) >= 1/√2 (from 1 + x where x >= 0, 1 − x where x < 0:
-    no cancellation), the other component y / (2r). At φ = ±π (y = ±0) the result is (0, 1)."""
+    no cancellation), the other component y / (2r). Within 8·eps of φ = ±π (cos φ/2 <= 4·eps,
+    where the sign of y is rounding) the result is exactly (0, ±1): a clamp to an arc with its
+    midpoint opposite then meets the exact tie and takes the lower end in every dtype and fusion,
+    as it does for an angle of exactly ±π (by rounding, float32 and float64 had taken different
+    ends, rotations 59° apart)."""
     pos = x >= 0
     r = jnp.sqrt(jnp.where(pos, 1 + x, 1 - x) / 2)
     other = y / (2 * r)
-    return jnp.where(pos, r, jnp.abs(other)), jnp.where(pos, other, jnp.where(y < 0, -r, r))
+    c_neg = jnp.abs(other)
+    c_neg = jnp.where(c_neg <= 4 * _eps(x.dtype), 0, c_neg)
+    return jnp.where(pos, r, c_neg), jnp.where(pos, other, jnp.where(y < 0, -r, r))
 
 
 def _euler_half_vectors(c: list, layout) -> tuple[list, list, Array, Array]:

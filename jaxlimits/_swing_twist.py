@@ -24,6 +24,7 @@ from ._quaternion import (
     _limit_constant,
     _quat,
     _shared,
+    _stored,
     _sum_last,
     quat_conj,
     quat_mul,
@@ -210,25 +211,32 @@ def clamp_half_angle(
     return _clamp_half_angle(c, s, lower, upper)[:2]
 
 
-def _clamp_half_angle(c, s, lower, upper) -> tuple[Array, Array, Array]:
-    """:func:`clamp_half_angle` and the mask of the twists it left unchanged."""
+def _clamp_half_angle(c, s, lower, upper, once: bool = False) -> tuple[Array, Array, Array]:
+    """:func:`clamp_half_angle` and the mask of the twists it left unchanged. ``once``: the
+    choice (inside, upper, lower) made once and stored, so that every fusion reading the result
+    takes the same end (XLA re-evaluates cheap comparisons in each fusion, where FMA contraction
+    can round ``s·cos β − c·sin β`` to either side of 0 at a tie, and a result mixing the ends'
+    components is not a rotation)."""
     c, s, lower, upper = (_as_float(x) for x in (c, s, lower, upper))
-    half_pi = math.pi / 2
     lo, hi = lower / 2, upper / 2
-    b_hi = (lo + hi) / 2 + half_pi  # in [0, π]
-    b_lo = (lo + hi) / 2 - half_pi  # in [-π, 0]
+    mid = (lo + hi) / 2  # m/2, in [-π/2, π/2]; the boundaries m/2 ± π/2 have the unit vectors
+    # (∓sin, ±cos)(m/2), exact where m = 0: cos(π/2) rounds to +6e-17 in float64 and -4e-8 in
+    # float32, and the tie at the point opposite the midpoint went to different ends
     # The limits' sines and cosines computed once (see _limit_constant): as separate scalars XLA
     # fused them into the per-rotation loops and evaluated them per element (Hinge clamp 29 ->
     # 15 ns per rotation with the limits as jit arguments, SwingTwist qvec 104 -> 79).
-    ang = jnp.stack(jnp.broadcast_arrays(lo, hi, b_hi, b_lo), axis=-1)
+    ang = jnp.stack(jnp.broadcast_arrays(lo, hi, mid), axis=-1)
     cs, sn = _limit_constant(jnp.cos(ang)), _limit_constant(jnp.sin(ang))
-    c_lo, c_hi, cb_hi, cb_lo = (cs[..., i] for i in range(4))
-    s_lo, s_hi, sb_hi, sb_lo = (sn[..., i] for i in range(4))
+    c_lo, c_hi, c_m = (cs[..., i] for i in range(3))
+    s_lo, s_hi, s_m = (sn[..., i] for i in range(3))
     above = _before(c_hi, s_hi, c, s)  # upper/2 < φ
     below = _before(c, s, c_lo, s_lo)  # φ < lower/2
-    up_from_above = (b_hi > half_pi) | _before(c, s, cb_hi, sb_hi)
-    up_from_below = (b_lo > -half_pi) & _before(c, s, cb_lo, sb_lo)
+    up_from_above = (mid > 0) | _before(c, s, -s_m, c_m)  # φ < m/2 + π/2
+    up_from_below = (mid > 0) & _before(c, s, s_m, -c_m)  # φ < m/2 − π/2
     to_upper = jnp.where(above, up_from_above, up_from_below)
     inside = ~(above | below)
+    if once:  # 0 inside, 1 upper, 2 lower (NaN for a NaN c: the lower end, finite)
+        k = _stored(jnp.where(inside, 0, jnp.where(to_upper, 1, 2)).astype(c.dtype), c)
+        inside, to_upper = k == 0, k == 1
     return (jnp.where(inside, c, jnp.where(to_upper, c_hi, c_lo)),
             jnp.where(inside, s, jnp.where(to_upper, s_hi, s_lo)), inside)
