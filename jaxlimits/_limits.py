@@ -869,13 +869,23 @@ class _SwingTwistBase(JointLimit):
 
     def _clamp(self, q):
         dtype = q.dtype
-        if self.frame is not None:
+        qc = [q[..., i] for i in range(4)]
+        if self.frame is not None:  # F* ⊗ q, and F ⊗ out below, on component lists
             f = self.frame.astype(dtype)
-            q = quat_mul(quat_conj(f), q)
+            fc = [f[..., i] for i in range(4)]
+            qc = _mul_sparse([fc[0], -fc[1], -fc[2], -fc[3]], qc)
+        # q's components written out once, component-major (_stacked: one (4, n) pass). With a
+        # frame, XLA otherwise evaluated F* ⊗ q again in each fusion reading it, the output's
+        # stack included, per output component (in-process A/B, 10^6 float32, mmap off, ns per
+        # rotation, qvec with a frame: clamp 208 -> 20, clamp+VJP 244 -> 58, jax.jvp 632 ->
+        # 74); without one, forward mode read q's components from the (n, 4) input in each of
+        # its fusions (qvec jax.jvp 212 -> 86, mrp 141 -> 124, expmap 217 -> 172; clamp and
+        # clamp+VJP within noise: qvec 24.5 -> 25.4 and 69.0 -> 64.6, medians of 9)
+        qc = jnp.unstack(_stacked(*qc), axis=-1)
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
         swing_first = self.order == "swing_twist"
-        s, (tw, tp, *_) = _swing_parts(tuple(q[..., i] for i in range(4)), axis, swing_first)
+        s, (tw, tp, *_) = _swing_parts(tuple(qc), axis, swing_first)
         # The swing's tangents stored (each read along several paths in reverse mode): expmap's
         # cotangent of q was otherwise computed inside the (n, 4) fusion that sums q's padded
         # component cotangents, element by element (A/B at 262144 f32: clamp+VJP 136 -> 108 ns;
@@ -897,7 +907,10 @@ class _SwingTwistBase(JointLimit):
         # carry cotangents for the zeros through stacks and slices.
         cols = _mul_sparse(sc, twist) if swing_first else _mul_sparse(twist, sc)
         if self.frame is not None:
-            return _materialized(quat_mul(f, jnp.stack(cols, axis=-1)))
+            # each component of F ⊗ out reads all four of out's: stored first, or XLA evaluated
+            # the whole recomposition four times per output component (qvec clamp 208 -> 94 ns
+            # in the A/B above, before q's components were stored)
+            cols = _mul_sparse(fc, jnp.unstack(_stacked(*cols), axis=-1))
         # Stored before clamp's canonical sign reads it. _stacked rather than _materialized of
         # the minor-axis stack (A/B at 262144 f32: clamp qvec 21.7 -> 19.5 ns, mrp 22.3 -> 18.6,
         # expmap 49.2 -> 42.2; clamp+VJP qvec 34.2 -> 31.1, mrp and expmap within ±3%; outputs
