@@ -874,14 +874,18 @@ class _SwingTwistBase(JointLimit):
             f = self.frame.astype(dtype)
             fc = [f[..., i] for i in range(4)]
             qc = _mul_sparse([fc[0], -fc[1], -fc[2], -fc[3]], qc)
-        # q's components written out once, component-major (_stacked: one (4, n) pass). With a
-        # frame, XLA otherwise evaluated F* ⊗ q again in each fusion reading it, the output's
-        # stack included, per output component (in-process A/B, 10^6 float32, mmap off, ns per
-        # rotation, qvec with a frame: clamp 208 -> 20, clamp+VJP 244 -> 58, jax.jvp 632 ->
-        # 74); without one, forward mode read q's components from the (n, 4) input in each of
-        # its fusions (qvec jax.jvp 212 -> 86, mrp 141 -> 124, expmap 217 -> 172; clamp and
-        # clamp+VJP within noise: qvec 24.5 -> 25.4 and 69.0 -> 64.6, medians of 9)
-        qc = jnp.unstack(_stacked(*qc), axis=-1)
+        # q's components written out once, component-major (_stacked: one (4, n) pass), with a
+        # frame and in the tangent's pieces. With a frame, XLA otherwise evaluated F* ⊗ q again
+        # in each fusion reading it, the output's stack included, per output component
+        # (in-process A/B, 10^6 float32, mmap off, ns per rotation, qvec with a frame: clamp
+        # 208 -> 20, clamp+VJP 244 -> 58, jax.jvp 632 -> 74); in the pieces, forward mode read
+        # q's components from the (n, 4) input in each of its fusions (stored everywhere: qvec
+        # jax.jvp 212 -> 86, mrp 141 -> 124, expmap 217 -> 172; clamp and clamp+VJP within
+        # noise, qvec 24.5 -> 25.4 and 69.0 -> 64.6, medians of 9). Not in a plain clamp, whose
+        # temporaries it took from 32.0 to 34.3 MB at 10^6 float32, past glibc's 32 MiB mmap
+        # threshold (default allocator: qvec clamp 21.5 -> 32.8 ns in a bench run).
+        if self.frame is not None or multipliers_given():
+            qc = jnp.unstack(_stacked(*qc), axis=-1)
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
         swing_first = self.order == "swing_twist"
