@@ -79,7 +79,6 @@ from ._quaternion import (
 )
 from ._swing_twist import (
     _NAMED,
-    _before,
     _clamp_half_angle,
     _comp,
     _decompose,
@@ -779,18 +778,13 @@ def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: boo
     like = jax.lax.stop_gradient(qn[..., 0])
     c = [_stored(x, like) if i != 1 else x for i, x in enumerate(c)]
     s = [_stored(x, like) if i != 1 else x for i, x in enumerate(s)]
-    c[0], s[0], free0 = _clamp_half_angle(c[0], s[0], lower[..., 0], upper[..., 0], once=True)
-    c[2], s[2], free2 = _clamp_half_angle(c[2], s[2], lower[..., 2], upper[..., 2], once=True)
-    # the middle clipped in half angles (within [-π/4, π/2]), compared as clamp_half_angle does
-    mid = jnp.stack(jnp.broadcast_arrays(lower[..., 1], upper[..., 1]), axis=-1) / 2
-    mc, ms = _limit_constant(jnp.cos(mid)), _limit_constant(jnp.sin(mid))
-    below = _before(c[1], s[1], mc[..., 0], ms[..., 0])
-    above = _before(mc[..., 1], ms[..., 1], c[1], s[1])
-    k = _stored(jnp.where(below, 2, jnp.where(above, 1, 0)).astype(c[1].dtype), c[1])
-    below, above = k == 2, k == 1
-    free1 = k == 0
-    c[1] = jnp.where(below, mc[..., 0], jnp.where(above, mc[..., 1], c[1]))
-    s[1] = jnp.where(below, ms[..., 0], jnp.where(above, ms[..., 1], s[1]))
+    # The middle's clip is the same clamp: its range and limits span at most π, so an angle
+    # outside [lower, upper] is nearer by angle to the end it passed (a tie only where both
+    # ends are one point); its half angle lies in [-π/4, π/2], cos >= 0.
+    free = [None] * 3
+    for i in range(3):
+        c[i], s[i], free[i] = _clamp_half_angle(c[i], s[i], lower[..., i], upper[..., i], once=True)
+    free0, free1, free2 = free
     if store:
         c, s = (jnp.unstack(_stacked(*x), axis=-1) for x in (c, s))
     return _stacked(*_euler_quat(c, s, seq)), (c, s, (free0, free1, free2), lock0, lock_pi)
