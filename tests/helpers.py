@@ -3,6 +3,7 @@ samplers live in experiments/problems.py (shared with the experiments) and are r
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from experiments.problems import all_seqs, random_quats, singular_quats  # noqa: F401
@@ -18,6 +19,25 @@ def tol(dtype) -> float:
 def quat_close_up_to_sign(a, b) -> np.ndarray:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1))
+
+
+# clamp, violation and contains (default atol) in one compiled program: XLA shares their common
+# work (the decomposition, the projection), so the three compile in about half the time they
+# take as three programs (2048 rotations, float32, -O0: 0.45-0.48 s against 0.96-1.04 s for
+# SwingTwist, EulerBox, EllipticCylinder; 2.2 s against 4.2 s for a 32-point ConvexHull).
+_FORWARD = jax.jit(lambda lim, x: (lim.clamp(x), lim.violation(x), lim.contains(x)))
+PAD = 2048  # rows of :func:`forward`'s padded batch: one compile per limit structure and dtype
+
+
+def forward(lim, x, fill=(1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(lim.clamp(x), lim.violation(x), lim.contains(x))`` for rotations ``x (n, 4)``, n <= PAD,
+    as NumPy arrays, computed on x padded to PAD rows with ``fill`` (padded and sliced in NumPy:
+    eager jax ops compile once per shape each), so every batch size shares one compile."""
+    x = np.asarray(x)
+    n = x.shape[0]
+    assert x.ndim == 2 and n <= PAD, x.shape
+    pad = np.broadcast_to(np.asarray(fill, x.dtype), (PAD - n, 4))
+    return tuple(np.asarray(a)[:n] for a in _FORWARD(lim, np.concatenate([x, pad])))
 
 
 def fd_jacobian(f, x, eps=None):

@@ -77,19 +77,22 @@ def check_clamp(n: int = N_ROT, seed: int = 0) -> None:
 
     tol = 16 * np.sqrt(np.finfo(np.float32).eps)  # contains' default atol
     traced = jax.jit(lambda lim, x: lim.clamp(x))
-    viol64 = jax.jit(lambda lim, x: lim.violation(x))
+    # the float64 reference (clamp and violation: one program, compiled at -O0 like the rest of
+    # the suite; only the float32 code under test needs the default level)
+    ref64 = jax.jit(lambda lim, x: (lim.clamp(x), lim.violation(x)),
+                    compiler_options={"xla_backend_optimization_level": 0})
     for name, lim in limits().items():  # float64 numbers (x64 on): lim.clamp follows q's dtype
         m = n // 10 if "Hull" in name else n  # GJK: ~1 µs per rotation and call
         q64 = np.concatenate([random_quats(m, seed=seed), singular_quats()])
         q = jnp.asarray(q64, jnp.float32)
         q64 = np.asarray(q, np.float64)  # the same rotations
-        c64 = np.asarray(traced(lim, jnp.asarray(q64)))
+        c64 = np.asarray(ref64(lim, jnp.asarray(q64))[0])
         folded = jax.jit(lambda x, lim=lim: lim.clamp(x))
         for how, clamp in (("traced", lambda x: traced(lim, x)), ("folded", folded)):
             c = clamp(q)
             assert np.all(np.isfinite(np.asarray(c))), (name, how)
             c_64 = jnp.asarray(np.asarray(c, np.float64))
-            outside = np.asarray(viol64(lim, c_64))
+            outside = np.asarray(ref64(lim, c_64)[1])
             farther = _angle(q64, c) - _angle(q64, c64)
             moved = _angle(c, clamp(c))
             for what, err in (("violation", outside), ("farther than f64", farther), ("re-clamp", moved)):
@@ -122,12 +125,15 @@ def check_twist_guard(m: int = 8192, seed: int = 0) -> None:
         eps = float(np.finfo(dtype).eps)
         for axis in range(3):
             q = jnp.asarray(_near_twist_guard(m, axis, dtype, rng))
-            for fn in (jl.swing_twist, jl.twist_swing):
-                a, b = jax.jit(lambda x, fn=fn, axis=axis: fn(x, "xyz"[axis]))(q)
+            fns = (jl.swing_twist, jl.twist_swing)
+            # both decompositions and their recompositions, one program per dtype and axis
+            parts = jax.jit(lambda x, axis=axis: [(a, b, jl.quat_mul(a, b))
+                                                  for a, b in (fn(x, "xyz"[axis]) for fn in fns)])(q)
+            for fn, (a, b, ab) in zip(fns, parts):
                 for what, x in (("first", a), ("second", b)):
                     err = float(np.max(np.abs(np.linalg.norm(np.asarray(x, np.float64), axis=-1) - 1)))
                     assert err <= 16 * eps, (fn.__name__, np.dtype(dtype).name, axis, what, err)
-                back = np.abs(np.sum(np.asarray(jl.quat_mul(a, b), np.float64) * np.asarray(q, np.float64), -1))
+                back = np.abs(np.sum(np.asarray(ab, np.float64) * np.asarray(q, np.float64), -1))
                 assert float(np.max(1 - back)) <= 16 * eps, (fn.__name__, np.dtype(dtype).name, axis)
     tol = 16 * np.sqrt(np.finfo(np.float32).eps)
     q = jnp.asarray(np.concatenate([_near_twist_guard(m, a, np.float32, rng) for a in range(3)]))

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import eqns, fd_jacobian, scan_lengths
+from helpers import eqns, fd_jacobian, forward, scan_lengths
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -70,13 +70,14 @@ def test_inside_returns_point_and_zero_distance(dtype):
     for dim in (2, 3):
         v = rng.normal(size=(20, dim))
         q = rng.dirichlet(np.ones(20), 50) @ v
-        c, info = _proj_info(jnp.asarray(q, dtype), jnp.asarray(v, dtype))
-        np.testing.assert_array_equal(np.asarray(c), np.asarray(jnp.asarray(q, dtype)))
-        assert np.all(np.asarray(info.distance) == 0)
-        assert np.all(np.asarray(info.support_size) == dim + 1)
+        # the 50 inside points, then the 20 vertices (one batch: one compile)
+        c, info = _proj_info(jnp.asarray(np.concatenate([q, v]), dtype), jnp.asarray(v, dtype))
+        c, cv = np.asarray(c[:50]), np.asarray(c[50:])
+        np.testing.assert_array_equal(c, np.asarray(jnp.asarray(q, dtype)))
+        assert np.all(np.asarray(info.distance[:50]) == 0)
+        assert np.all(np.asarray(info.support_size[:50]) == dim + 1)
         # a vertex of the hull is its own closest point
-        c = _proj(jnp.asarray(v, dtype), jnp.asarray(v, dtype))
-        np.testing.assert_allclose(np.asarray(c), v.astype(dtype), atol=1e-12 if dtype == np.float64 else 1e-5)
+        np.testing.assert_allclose(cv, v.astype(dtype), atol=1e-12 if dtype == np.float64 else 1e-5)
 
 
 DEGENERATE = {
@@ -95,28 +96,36 @@ def test_degenerate_hulls_finite_values_and_gradients(dtype):
         q = np.concatenate([hull_queries(rng, v, 4, 6), v[:1], v[-1:], [v.mean(0)]])
         v = np.concatenate([v, np.repeat(v[:1], 12 - len(v), 0)])  # fixed shapes: one compile
         vj, qj = jnp.asarray(v, dtype), jnp.asarray(q, dtype)
-        c = np.asarray(_proj(qj, vj), np.float64)
+        c, jp = _value_and_jac(qj, vj)
+        c = np.asarray(c, np.float64)
         assert np.isfinite(c).all()
         vr, qr = v.astype(dtype).astype(np.float64), q.astype(dtype).astype(np.float64)
         for x, got in zip(qr, c):
             ref, _ = hull_closest_reference(vr, x)
             tol = 1e-9 if dtype == np.float64 else 1e-5
             assert np.linalg.norm(got - ref) <= tol * max(1, np.abs(vr - x).max())
-        jp = _jac(qj, vj)
         for j in jp:
             assert np.isfinite(np.asarray(j)).all()
 
 
-_jac = jax.jit(jax.vmap(jax.jacrev(lambda x, vv: jl.project_convex(x, jl.Polytope(vv)), argnums=(0, 1)),
-                        in_axes=(0, None)))
+@jax.jit
+def _value_and_jac(q, v):
+    """Closest points of the queries ``q (m, d)`` on conv(v) and each one's Jacobians w.r.t. the
+    query and the vertices, from one forward pass (its VJP, one pullback per coordinate)."""
+    def one(x):
+        c, pull = jax.vjp(lambda x_, v_: jl.project_convex(x_, jl.Polytope(v_)), x, v)
+        return c, jax.vmap(pull)(jnp.eye(x.shape[-1], dtype=x.dtype))
+    return jax.vmap(one)(q)
 
 
 def _feature_stable(v, x, h=1e-5):
-    """Whether the active feature (support size) is the same at x and nearby (no switch)."""
+    """Whether the active feature (support size) is the same at x and nearby (no switch), and
+    that support size."""
     rng = np.random.default_rng(0)
     xs = np.concatenate([x[None], x + h * rng.normal(size=(6,) + x.shape)])
     _, info = _proj_info(jnp.asarray(xs), jnp.asarray(v))
-    return bool(np.all(np.asarray(info.support_size) == int(info.support_size[0])))
+    size = np.asarray(info.support_size)
+    return bool(np.all(size == size[0])), int(size[0])
 
 
 def _flat(dim, n=8):
@@ -135,10 +144,10 @@ def test_gradients_match_finite_differences():
         dim = 3 if trial % 2 else 2
         v = rng.normal(size=(8, dim))
         x = v.mean(0) + rng.normal(size=dim) * rng.uniform(1.5, 4)
-        if not _feature_stable(v, x):
+        stable, size = _feature_stable(v, x)
+        if not stable:
             continue
-        _, info = _proj_info(jnp.asarray(x), jnp.asarray(v))
-        seen.add((dim, int(info.support_size)))
+        seen.add((dim, size))
         f, jr_fn, jf_fn = _FLAT[dim]
         z = np.concatenate([x, v.ravel()])
         jr = np.asarray(jr_fn(jnp.asarray(z)))
@@ -275,13 +284,14 @@ def test_convex_hull_limit_by_hand():
     lim_v = jl.ConvexHull(corners)  # given as quaternion vectors
     q = _qvec_quat([[0.6, 0.0, 0.0], [0.1, -0.2, 0.25], [0.5, 0.5, 0.0]])
     want = _qvec_quat([[s, 0, 0], [0.1, -0.2, 0.25], [s, s, 0]])
-    for li in (lim, lim_v):
-        np.testing.assert_allclose(np.asarray(_CLAMP(li, q)), want, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(_CLAMP(li, -q)), want, atol=1e-12)
-    assert (np.asarray(_VIOL(lim, q)) <= 1e-9).tolist() == [False, True, False]
-    np.testing.assert_allclose(float(_VIOL(lim, q)[0]), 2 * np.arcsin(0.6) - 2 * np.arcsin(s), atol=1e-12)
+    for li in (lim, lim_v):  # (one compile: every batch padded, see helpers.forward)
+        np.testing.assert_allclose(forward(li, q)[0], want, atol=1e-12)
+        np.testing.assert_allclose(forward(li, -q)[0], want, atol=1e-12)
+    _, v, inside = forward(lim, q)
+    assert (v <= 1e-9).tolist() == [False, True, False] and inside.tolist() == [False, True, False]
+    np.testing.assert_allclose(v[0], 2 * np.arcsin(0.6) - 2 * np.arcsin(s), atol=1e-12)
     # the measured poses themselves are inside
-    assert float(_VIOL(lim, _qvec_quat(corners)).max()) <= 1e-12
+    assert float(forward(lim, _qvec_quat(corners))[1].max()) <= 1e-12
 
 
 def test_convex_hull_at_angle_pi_takes_the_closer_antipode():
@@ -294,11 +304,11 @@ def test_convex_hull_at_angle_pi_takes_the_closer_antipode():
     lim = jl.ConvexHull(pts)
     q = np.array([[0.0, *u], [1e-9, *u], [0.5, 0.5, 0.5, 0.5]])
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    got = np.asarray(_CLAMP(lim, jnp.asarray(q)))
+    got, v, _ = forward(lim, q)
     # rows 0 and 1: the rotation itself (up to the double cover)
     for i in (0, 1):
         assert min(np.abs(got[i] - q[i]).max(), np.abs(got[i] + q[i]).max()) <= 1e-8
-    assert float(_VIOL(lim, jnp.asarray(q[:2])).max()) <= 1e-7
+    assert float(v[:2].max()) <= 1e-7
     # row 2: the hull's closest point to its own v (w > 0), its w rebuilt
     c = np.asarray(jl.project_convex(jnp.asarray(q[2, 1:]), jl.Polytope(jnp.asarray(pts))))
     np.testing.assert_allclose(got[2, 1:], c, atol=1e-12)
@@ -322,10 +332,10 @@ def test_swing_hull_matches_swing_twist_for_a_fine_polygon():
     for axis, order in (("x", "swing_twist"), ("y", "twist_swing"), ("z", "swing_twist")):
         hull = jl.SwingHull((-0.4, 0.7), poly, twist_axis=axis, order=order)
         ell = jl.SwingTwist((-0.4, 0.7), (a1, a2), twist_axis=axis, order=order)
-        ch, ce = _CLAMP(hull, q), _CLAMP(ell, q)
+        ch, ce = np.asarray(_CLAMP(hull, q)), forward(ell, q)[0]  # (ell's violation below: the same compile)
         d = np.abs(np.asarray(jl.quat_angle(jl.quat_mul(jl.quat_conj(ch), ce))))
         assert d.max() < 1.5 * edge, (axis, order, d.max(), edge)
-        assert float(_VIOL(ell, ch).max()) < 1e-9
+        assert float(forward(ell, ch)[1].max()) < 1e-9
 
 
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
@@ -366,7 +376,7 @@ def test_lane_counts_off_multiples_of_128():
     (gx, gv), (ox, ov) = grad(x, v), grad(x[:500], v)
     np.testing.assert_allclose(np.asarray(gx)[:500], np.asarray(ox), rtol=0, atol=1e-12)
     # the shape's gradient sums over the real queries only: minus the 12 not in the other batch
-    rest = jax.grad(lambda w: jnp.sum(jnp.cos(3 * jl.project_convex(x[500:], jl.Polytope(w)))))(v)
+    rest = jax.jit(jax.grad(lambda w: jnp.sum(jnp.cos(3 * jl.project_convex(x[500:], jl.Polytope(w))))))(v)
     np.testing.assert_allclose(np.asarray(gv), np.asarray(ov + rest), rtol=0, atol=1e-10)
 
 

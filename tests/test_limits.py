@@ -6,7 +6,16 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import all_seqs, eqns, fd_jacobian, quat_close_up_to_sign, random_quats, scan_lengths, singular_quats
+from helpers import (
+    all_seqs,
+    eqns,
+    fd_jacobian,
+    forward,
+    quat_close_up_to_sign,
+    random_quats,
+    scan_lengths,
+    singular_quats,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -18,28 +27,6 @@ PI = np.pi
 
 
 _CLAMP = jax.jit(lambda lim, x: lim.clamp(x))
-_VIOL = jax.jit(lambda lim, x: lim.violation(x))
-_CONTAINS = eqx.filter_jit(lambda lim, x, atol=None: lim.contains(x, atol))
-_PAD = 2048  # the property test pads every batch to this length: one compile per limit structure
-
-
-def _padded(f, limit, x):
-    """f(limit, x) on x padded (with identities) to _PAD rows; the first len(x) rows back, as a
-    NumPy array (padded and sliced in NumPy: eager jax ops compile once per shape each)."""
-    x = np.asarray(x)
-    n = x.shape[0]
-    assert n <= _PAD
-    pad = np.zeros((_PAD - n, 4), x.dtype)
-    pad[:, 0] = 1
-    return np.asarray(f(limit, np.concatenate([x, pad])))[:n]
-
-
-def clamp(lim, x):
-    return _padded(_CLAMP, lim, x)
-
-
-def viol(lim, x):
-    return _padded(_VIOL, lim, x)
 
 
 def _rotations(limit, n, seed, dtype):
@@ -47,7 +34,7 @@ def _rotations(limit, n, seed, dtype):
     rng = np.random.default_rng(seed)
     u = random_quats(n, seed)
     near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
-    c = np.asarray(_padded(_CLAMP, limit, np.asarray(u[: n // 2], dtype)), np.float64)
+    c = np.asarray(forward(limit, np.asarray(u[: n // 2], dtype))[0], np.float64)
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -73,18 +60,18 @@ def _qvec_tol(kind, q, dtype):
 def _check_properties(kind, limit, seed):
     for dtype in (np.float32, np.float64):
         q = _rotations(limit, 600, seed % 1000, dtype)
-        c = clamp(limit, q)
+        c, v, _ = forward(limit, q)
         tol = _qvec_tol(kind, c, dtype)
-        assert np.all(np.isfinite(np.asarray(c)))
-        assert np.all(np.asarray(c[:, 0]) >= 0)
+        assert np.all(np.isfinite(c))
+        assert np.all(c[:, 0] >= 0)
         # contains(clamp(q)) (default atol), violation(clamp(q)) == 0 (to rounding)
-        assert np.all(np.asarray(viol(limit, c)) <= tol)
-        assert bool(_padded(_CONTAINS, limit, c).all())
+        cc, vc, contained = forward(limit, c)
+        assert np.all(vc <= tol)
+        assert bool(contained.all())
         # idempotent; inside unchanged (up to sign)
-        assert np.all(quat_close_up_to_sign(clamp(limit, c), c) <= tol)
+        assert np.all(quat_close_up_to_sign(cc, c) <= tol)
         # q and -q give the same result
-        assert np.all(quat_close_up_to_sign(clamp(limit, -q), c) <= tol)
-        v = np.asarray(viol(limit, q))
+        assert np.all(quat_close_up_to_sign(forward(limit, -q)[0], c) <= tol)
         inside = v <= _tol(dtype)
         assert np.all(quat_close_up_to_sign(c[inside], q[inside]) <= tol[inside])
         # violation > 0 wherever the clamp moved q
@@ -102,7 +89,7 @@ def test_limit_properties(kind, seed):
 def test_hull_limit_properties():
     # GJK limits compile slowly: fixed seeds instead of hypothesis draws (one point: tests/test_gjk.py).
     # Seed 2 gives 3 points (a flat hull), seed 5 32 points. The flat one is padded with copies of
-    # its first point (the same hull) to 32, so both share one compile per dtype and function.
+    # its first point (the same hull) to 32, so both share one compile per dtype.
     flat, full = (make_limit("hull", np.random.default_rng(s)) for s in (2, 5))
     assert flat.points.shape == (3, 3) and full.points.shape == (32, 3)
     padded = jl.ConvexHull(np.concatenate([flat.points, np.repeat(flat.points[:1], 29, 0)]))
@@ -173,7 +160,7 @@ def test_single_axis_by_hand(space, dtype):
                 expect.append(_about(axis, sgn * min(abs(ang), a)))
     qs, expect = jnp.asarray(np.array(qs), dtype), np.array(expect)
     for name, lim in limits.items():
-        c = np.asarray(_CLAMP(lim, qs), np.float64)
+        c = np.asarray(forward(lim, qs)[0], np.float64)
         err = quat_close_up_to_sign(c, expect)
         assert err.max() <= tol, (name, err)
     # twist about x for the swing-twist types and the hinge
@@ -181,7 +168,7 @@ def test_single_axis_by_hand(space, dtype):
     qt = jnp.asarray(np.array([_about(0, np.deg2rad(d)) for d in degs]), dtype)
     et = np.array([_about(0, np.deg2rad(np.clip(d, -30, 30) if abs(d) < 150 else 30.0)) for d in degs])
     for lim in (limits["swing"], jl.Hinge.from_degrees(-30, 30)):
-        assert quat_close_up_to_sign(np.asarray(_CLAMP(lim, qt), np.float64), et).max() <= tol
+        assert quat_close_up_to_sign(np.asarray(forward(lim, qt)[0], np.float64), et).max() <= tol
 
 
 def test_twist_nearest_by_angle_not_sine():
@@ -438,11 +425,12 @@ def test_bad_input_errors():
 @pytest.mark.parametrize("kind", KINDS)
 def test_zero_nonfinite_and_nonunit(kind):
     lim = make_limit(kind, np.random.default_rng(3))
-    bad = jnp.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
-    assert np.all(np.isnan(np.asarray(_CLAMP(lim, bad))))
-    q = jnp.asarray(random_quats(50, seed=4))
+    bad = np.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
+    # padded with NaN rows: a batch of bad rotations only (loops stop on non-finite lanes)
+    assert np.all(np.isnan(forward(lim, bad, fill=(np.nan, 0, 0, 1))[0]))
+    q = random_quats(50, seed=4)
     # rounding of the normalization moves w by eps; qvec-based limits rebuild w to sqrt(eps)
-    assert quat_close_up_to_sign(_CLAMP(lim, 3.0 * q), _CLAMP(lim, q)).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
+    assert quat_close_up_to_sign(forward(lim, 3.0 * q)[0], forward(lim, q)[0]).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
 
 
 def test_batched_limits_and_jit_spellings():
