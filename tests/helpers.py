@@ -4,6 +4,7 @@ samplers live in experiments/problems.py (shared with the experiments) and are r
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments.problems import all_seqs, random_quats, singular_quats  # noqa: F401
@@ -38,6 +39,34 @@ def forward(lim, x, fill=(1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, 
     assert x.ndim == 2 and n <= PAD, x.shape
     pad = np.broadcast_to(np.asarray(fill, x.dtype), (PAD - n, 4))
     return tuple(np.asarray(a)[:n] for a in _FORWARD(lim, np.concatenate([x, pad])))
+
+
+def _forward_and_grad(lim, x, w):
+    def loss(lim_, y):
+        c, v = lim_.clamp(y), lim_.violation(y)
+        return jnp.sum(v) + jnp.sum(c * w), (c, v)
+
+    (_, (c, v)), (g_lim, g_x) = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(lim, x)
+    return c, v, lim.contains(x), g_lim, g_x
+
+
+_FORWARD_AND_GRAD = jax.jit(_forward_and_grad)
+
+
+def forward_and_grad(lim, x) -> tuple:
+    """:func:`forward` and the gradient of ``sum(violation(x)) + sum(clamp(x) · w)`` (w a fixed
+    random (PAD, 4) array, zero on the padding) w.r.t. the limit and x, from one compiled program
+    per limit structure and dtype: ``(clamp, violation, contains, gradient w.r.t. the limit's
+    arrays (a list of NumPy arrays, summed over the padded batch), gradient w.r.t. x (n, 4))``."""
+    x = np.asarray(x)
+    n = x.shape[0]
+    assert x.ndim == 2 and n <= PAD, x.shape
+    pad = np.broadcast_to(np.asarray((1.0, 0.0, 0.0, 0.0), x.dtype), (PAD - n, 4))
+    w = np.random.default_rng(2).normal(size=(PAD, 4)).astype(x.dtype)
+    w[n:] = 0
+    c, v, inside, g_lim, g_x = _FORWARD_AND_GRAD(lim, np.concatenate([x, pad]), w)
+    return (np.asarray(c)[:n], np.asarray(v)[:n], np.asarray(inside)[:n],
+            [np.asarray(a) for a in jax.tree_util.tree_leaves(g_lim)], np.asarray(g_x)[:n])
 
 
 def fd_jacobian(f, x, eps=None):

@@ -7,10 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import (
+    PAD,
     all_seqs,
     eqns,
     fd_jacobian,
     forward,
+    forward_and_grad,
     quat_close_up_to_sign,
     random_quats,
     scan_lengths,
@@ -34,11 +36,16 @@ def _rotations(limit, n, seed, dtype):
     rng = np.random.default_rng(seed)
     u = random_quats(n, seed)
     near_id = np.concatenate([np.ones((n // 4, 1)), 1e-3 * rng.normal(size=(n // 4, 3))], 1)
-    c = np.asarray(forward(limit, np.asarray(u[: n // 2], dtype))[0], np.float64)
+    c = np.asarray(forward_and_grad(limit, np.asarray(u[: n // 2], dtype))[0], np.float64)
     near_lim = c + rng.normal(size=c.shape) * 10 ** rng.uniform(-8, -2, (len(c), 1))
     q = np.concatenate([u, near_id, near_lim, c, singular_quats()])
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return np.asarray(q, dtype)
+
+
+def _finite(grads) -> bool:
+    g_lim, g_x = grads
+    return all(np.all(np.isfinite(a)) for a in g_lim + [g_x])
 
 
 def _tol(dtype):
@@ -58,25 +65,34 @@ def _qvec_tol(kind, q, dtype):
 
 
 def _check_properties(kind, limit, seed):
+    """clamp / violation / contains properties, and finite gradients (w.r.t. the limit's numbers
+    and q) at every rotation of the sample, at their clamps (inside or on the boundary: violation
+    exactly zero must have a finite gradient) and at 20000 more uniform ones; float32 and float64.
+    Every call is one compiled program (helpers.forward_and_grad) per limit structure and dtype."""
+    many = random_quats(20_000, seed=1)
     for dtype in (np.float32, np.float64):
         q = _rotations(limit, 600, seed % 1000, dtype)
-        c, v, _ = forward(limit, q)
+        c, v, _, *g = forward_and_grad(limit, q)
         tol = _qvec_tol(kind, c, dtype)
         assert np.all(np.isfinite(c))
         assert np.all(c[:, 0] >= 0)
+        assert _finite(g)
         # contains(clamp(q)) (default atol), violation(clamp(q)) == 0 (to rounding)
-        cc, vc, contained = forward(limit, c)
+        cc, vc, contained, *gc = forward_and_grad(limit, c)
         assert np.all(vc <= tol)
         assert bool(contained.all())
+        assert _finite(gc)
         # idempotent; inside unchanged (up to sign)
         assert np.all(quat_close_up_to_sign(cc, c) <= tol)
         # q and -q give the same result
-        assert np.all(quat_close_up_to_sign(forward(limit, -q)[0], c) <= tol)
+        assert np.all(quat_close_up_to_sign(forward_and_grad(limit, -q)[0], c) <= tol)
         inside = v <= _tol(dtype)
         assert np.all(quat_close_up_to_sign(c[inside], q[inside]) <= tol[inside])
         # violation > 0 wherever the clamp moved q
         moved = quat_close_up_to_sign(c, q) > 10 * tol
         assert np.all(v[moved] > 0)
+        for i in range(0, len(many), PAD):
+            assert _finite(forward_and_grad(limit, many[i:i + PAD].astype(dtype))[3:]), (kind, i)
 
 
 @pytest.mark.parametrize("kind", [k for k in KINDS if "hull" not in k])
@@ -183,32 +199,6 @@ def test_asymmetric_swing_quadrants():
     for deg, exp in ((60, 60), (100, 80), (-10, -10), (-40, -20)):
         c = np.asarray(lim.clamp(jnp.asarray(_about(1, np.deg2rad(deg)))))
         assert quat_close_up_to_sign(c, _about(1, np.deg2rad(exp))) <= 1e-12
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_gradients_finite_on_many_rotations(kind, dtype):
-    limit = make_limit(kind, np.random.default_rng(KINDS.index(kind)))
-    q = np.concatenate([random_quats(20_000, seed=1), singular_quats()])
-    q = jnp.asarray(q, dtype)
-    w = jnp.asarray(np.random.default_rng(2).normal(size=(len(q) + 1000, 4)), dtype)
-
-    def loss(lim, x):
-        return jnp.sum(lim.violation(x)) + jnp.sum(lim.clamp(x) * w)
-
-    @jax.jit  # one compiled function: eager clamp / grad of the hulls took 4-10 s each
-    def grads(lim, x):
-        # the rotations and, as 1000 more rows, clamps of the first 1000 (inside or on the
-        # boundary: violation exactly zero must have a finite gradient). One gradient of both
-        # terms: a NaN or Inf in either term's gradient makes the sum non-finite, and a second
-        # gradient for the clamped rows cost its own compile (~2 s per test).
-        c = jax.lax.stop_gradient(lim.clamp(x[:1000]))
-        return jax.grad(loss, argnums=(0, 1))(lim, jnp.concatenate([x, c]))
-
-    g_lim, g_q = grads(limit, q)
-    assert g_q.shape == (len(q) + 1000, 4)
-    assert np.all(np.isfinite(np.asarray(g_q)))
-    for leaf in jax.tree_util.tree_leaves(g_lim):
-        assert np.all(np.isfinite(np.asarray(leaf)))
 
 
 @pytest.mark.parametrize("kind", ["swing-qvec-swing_twist", "swing-expmap-twist_swing", "swing-mrp-swing_twist",
