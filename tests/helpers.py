@@ -69,6 +69,17 @@ def forward_and_grad(lim, x) -> tuple:
             [np.asarray(a) for a in jax.tree_util.tree_leaves(g_lim)], np.asarray(g_x)[:n])
 
 
+def value_and_jacrev(f):
+    """``x -> (f(x), jax.jacrev(f)(x))`` for f: R^n -> R^m, jitted as one program (the Jacobian's
+    forward pass gives the value: one compile where f and its jacrev took two)."""
+    @jax.jit
+    def both(x):
+        y, pull = jax.vjp(f, x)
+        return y, jax.vmap(pull)(jnp.eye(y.size, dtype=y.dtype))[0]
+
+    return both
+
+
 def fd_jacobian(f, x, eps=None):
     """Float64 central-difference Jacobian of f: R^n -> R^m at x (1-D)."""
     x = np.asarray(x, np.float64)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import eqns, fd_jacobian, forward, scan_lengths
+from helpers import eqns, fd_jacobian, forward, scan_lengths, value_and_jacrev
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -129,8 +129,8 @@ def _feature_stable(v, x, h=1e-5):
 
 
 def _flat(dim, n=8):
-    f = jax.jit(lambda z: jl.project_convex(z[:dim], jl.Polytope(z[dim:].reshape(n, dim))))
-    return f, jax.jit(jax.jacrev(f)), jax.jit(jax.jacfwd(f))
+    f = lambda z: jl.project_convex(z[:dim], jl.Polytope(z[dim:].reshape(n, dim)))  # noqa: E731
+    return value_and_jacrev(f), jax.jit(jax.jacfwd(f))
 
 
 _FLAT = {2: _flat(2), 3: _flat(3)}
@@ -148,11 +148,11 @@ def test_gradients_match_finite_differences():
         if not stable:
             continue
         seen.add((dim, size))
-        f, jr_fn, jf_fn = _FLAT[dim]
+        both, jf_fn = _FLAT[dim]
         z = np.concatenate([x, v.ravel()])
-        jr = np.asarray(jr_fn(jnp.asarray(z)))
+        jr = np.asarray(both(jnp.asarray(z))[1])
         jf = np.asarray(jf_fn(jnp.asarray(z)))
-        fd = fd_jacobian(f, z, eps=1e-6)
+        fd = fd_jacobian(lambda y: both(jnp.asarray(y))[0], z, eps=1e-6)
         np.testing.assert_allclose(jr, fd, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(jf, jr, rtol=1e-12, atol=1e-12)
         checked += 1

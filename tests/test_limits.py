@@ -17,6 +17,7 @@ from helpers import (
     random_quats,
     scan_lengths,
     singular_quats,
+    value_and_jacrev,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -216,9 +217,9 @@ def test_gradients_wrt_limit_parameters_match_fd(kind):
         lim = eqx.combine(unravel(jnp.asarray(x)), static)
         return jnp.concatenate([lim.clamp(q).ravel(), lim.violation(q)])
 
-    f = jax.jit(f)
-    jr = np.asarray(jax.jit(jax.jacrev(f))(flat))
-    fd = fd_jacobian(lambda x: f(x), np.asarray(flat))
+    both = value_and_jacrev(f)
+    jr = np.asarray(both(flat)[1])
+    fd = fd_jacobian(lambda x: both(jnp.asarray(x))[0], np.asarray(flat))
     np.testing.assert_allclose(jr, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
 
 
@@ -232,9 +233,9 @@ def test_gradients_wrt_unnormalized_q_match_fd(kind):
     rng = np.random.default_rng(12)
     q = random_quats(64, seed=13) * rng.uniform(0.3, 3.0, (64, 1)) * rng.choice([-1.0, 1.0], (64, 1))
     q = q[np.abs(q[:, 0]) > 0.05][:12]
-    f = jax.jit(lambda x: limit.clamp(x.reshape(-1, 4)).ravel())
-    jr = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(q.ravel())))
-    fd = fd_jacobian(f, q.ravel())
+    both = value_and_jacrev(lambda x: limit.clamp(x.reshape(-1, 4)).ravel())
+    jr = np.asarray(both(jnp.asarray(q.ravel()))[1])
+    fd = fd_jacobian(lambda x: both(jnp.asarray(x))[0], q.ravel())
     np.testing.assert_allclose(jr, fd, rtol=1e-5, atol=1e-6)
     for dt in (jnp.float32, jnp.float64):
         bad = jnp.array([[0.0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0], [1e30, 1, 0, 0]], dt)
