@@ -283,8 +283,8 @@ def _distinct_kernels(compiled) -> dict:
             "kernel_instructions": sum(k.count("\n") for k in kernels)}
 
 
-def compile_and_latency(name, lim, dtype):
-    t_compile, compiled = _compile_time(lim, dtype, reps=3)
+def compile_and_latency(name, lim, dtype, reps=3):
+    t_compile, compiled = _compile_time(lim, dtype, reps=reps)
     kernels = _distinct_kernels(compiled)
     med, p90, med_arg, flops = _latency(lim, dtype)
     return {"limit": name, "dtype": np.dtype(dtype).name, "compile_s": t_compile, **kernels,
@@ -690,7 +690,7 @@ def main(argv=None):
         for dtype in (np.float32, np.float64):
             for n in sizes:
                 rows.append(measure(name, lim, n, dtype, detail=n == max(sizes)))
-            lat.append(compile_and_latency(name, lim, dtype))
+            lat.append(compile_and_latency(name, lim, dtype, reps=1 if quick else 3))
             progress(f"{name} {np.dtype(dtype).name}")
     ref = dispatch_reference()
     sync = sync_latencies(quick)
@@ -719,7 +719,7 @@ def main(argv=None):
           for dt in (np.float32, np.float64)]
     progress("vmap over rotations")
     base = numpy_baseline(1000 if quick else 1_000_000)
-    by_n, by_j = scaling([1, 100, 1000] if quick else [10**k for k in range(8)],
+    by_n, by_j = scaling([1, 1000] if quick else [10**k for k in range(8)],
                          [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])
 
     big = max(sizes)
@@ -740,7 +740,8 @@ def main(argv=None):
           "bound (it counts a while loop's body once); B/floor: the same over the floor's (32 float32, 64 "
           "float64).")
     print("compile s: trace + lower + compile of jit(vmap(clamp)), 1000 rotations, after the limit's timings "
-          "(median of 3); fresh: the first compile of the limit in a fresh process (with the sync latencies).")
+          "(median of 3, one with --quick); fresh: the first compile of the limit in a fresh process (with the sync "
+          "latencies).")
     print(f"\nwhat the compile follows (jit(vmap(clamp)), 1000 rotations, optimized HLO)\n{'limit':<30} {'dtype':>7} "
           f"{'fusions':>7} {'distinct kernels':>16} {'their instructions':>18}")
     for lr in lat:

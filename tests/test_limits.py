@@ -331,8 +331,13 @@ def _clamp_circle_ref(theta, lo, hi):
     return np.where((theta >= lo) & (theta <= hi), theta, out)
 
 
+# every sequence in float64 (the sequence logic); float32's rounding on one sequence of each
+# kind (Tait-Bryan / proper, extrinsic / intrinsic), the others being axis permutations of these
+_EULER_BOX_CASES = [(s, np.float64) for s in all_seqs()] + [(s, np.float32) for s in ("zyx", "XYZ", "yxy", "ZXZ")]
+
+
 @pytest.mark.filterwarnings("ignore:Gimbal lock")
-@pytest.mark.parametrize("seq", all_seqs())
+@pytest.mark.parametrize("seq, dtype", _EULER_BOX_CASES, ids=[f"{s}-{np.dtype(d).name}" for s, d in _EULER_BOX_CASES])
 def test_euler_box_clamp_against_scipy(seq, dtype):
     # Independent reference: SciPy's as_euler (float64), each angle clamped by EulerBox's rule,
     # from_euler. Rotations sampled uniformly and from Euler triples next to every face of the
@@ -517,6 +522,23 @@ def test_batch_layouts_match_one_rotation_at_a_time(kind):
         c, v = jax.vmap(one, in_axes=(None, 0, 0))(lim, fields, flat(q, 1))
         return c.reshape(b + (4,)), v.reshape(b)
 
+    one_by_one = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+
+    def reference_values(lim, q):  # the same, flattened in NumPy and padded to 128 rows (with
+        # the first row): one compile per kind instead of one per layout
+        names = [k for k in lim._event_ndims if getattr(lim, k) is not None]
+        arrays = [np.asarray(getattr(lim, k)) for k in names]
+        events = [a.shape[a.ndim - lim._event_ndims[k]:] for a, k in zip(arrays, names)]
+        b = np.broadcast_shapes(q.shape[:-1], *[a.shape[: a.ndim - len(e)] for a, e in zip(arrays, events)])
+        m = int(np.prod(b))
+        if m == 0:
+            return np.zeros(b + (4,)), np.zeros(b)
+        flat = [np.broadcast_to(a, b + e).reshape((m,) + e) for a, e in zip(arrays + [np.asarray(q)], events + [(4,)])]
+        padded = [np.concatenate([a, np.repeat(a[:1], 128 - m, 0)]) for a in flat]
+        template = eqx.tree_at(lambda x: [getattr(x, k) for k in names], lim, [a[0] for a in padded[:-1]])
+        c, v = one_by_one(template, padded[:-1], padded[-1])
+        return np.asarray(c)[:m].reshape(b + (4,)), np.asarray(v)[:m].reshape(b)
+
     def loss(f, lim, q, w):
         c, v = f(lim, q)
         return jnp.sum(c * w) + jnp.sum(jnp.sin(3 * v))
@@ -534,7 +556,7 @@ def test_batch_layouts_match_one_rotation_at_a_time(kind):
             rows += [[0, 0, np.cos(a), np.sin(a)] for a in t]
             q = jnp.asarray(np.concatenate([rows, -np.asarray(rows)]).reshape(qb + (4,)))
         c, v = ours(lim, q)
-        c_ref, v_ref = jax.jit(reference)(lim, q)
+        c_ref, v_ref = reference_values(lim, q)
         assert c.shape == c_ref.shape and v.shape == v_ref.shape
         np.testing.assert_allclose(np.asarray(c), np.asarray(c_ref), atol=1e-12, err_msg=f"{qb} {pb}")
         np.testing.assert_allclose(np.asarray(v), np.asarray(v_ref), atol=1e-12, err_msg=f"{qb} {pb}")
