@@ -208,15 +208,16 @@ def test_inside_points_unchanged_at_any_step_count(dim, dtype):
     p[dim + 1:dim + 11] = d[:10] * (1 - 2 * np.finfo(dtype).eps)
     p = jnp.asarray(p, dtype)
     r = jnp.asarray(r)
-    cold = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
-    warm = jl.project_ellipse_warm if dim == 2 else jl.project_ellipsoid_warm
+    # jitted: eager, every op of each call compiled on its own (~60 compiles per case)
+    cold = jax.jit(jl.project_ellipse if dim == 2 else jl.project_ellipsoid, static_argnames="n_steps")
+    warm = jax.jit(jl.project_ellipse_warm if dim == 2 else jl.project_ellipsoid_warm, static_argnames="n_steps")
     for n_steps in (0, 1, 3):
         np.testing.assert_array_equal(np.asarray(cold(p, r, n_steps=n_steps)), np.asarray(p))
         for t_prev in (0.0, 100.0, np.inf, np.nan):
             c, t = warm(p, r, jnp.full(p.shape[:1], t_prev, dtype), n_steps=n_steps)
             np.testing.assert_array_equal(np.asarray(c), np.asarray(p))
             np.testing.assert_array_equal(np.asarray(t), 0)
-    jac = jax.vmap(jax.jacrev(lambda x: cold(x, r)))(p)
+    jac = jax.jit(jax.vmap(jax.jacrev(lambda x: cold(x, r))))(p)
     np.testing.assert_array_equal(np.asarray(jac), np.broadcast_to(np.eye(dim, dtype=dtype), jac.shape))
 
 
