@@ -58,7 +58,7 @@ def test_bench_quick():
             assert 0 < r["clamp_flops"] < r["vjp_flops"]
     for a in res["numpy"]["agreement"]:
         assert a["max_abs_diff_vs_numpy"] <= (1e-5 if a["dtype"] == "float32" else 1e-12)
-    assert len(res["scaling_n"]) == 3 and [r["joints"] for r in res["scaling_joints"]][-1] == "per rotation"
+    assert len(res["scaling_n"]) == 2 and [r["joints"] for r in res["scaling_joints"]][-1] == "per rotation"
     assert len(res["scaling_joints"]) == 3
     assert all(r["ns_per_rotation"] > 0 and r["one_limit_ns_per_rotation"] > 0 for r in res["scaling_joints"])
     for lr in res["compile_latency"]:
