@@ -512,7 +512,8 @@ def test_interior_point_and_stopping_query(dtype):
         un = np.asarray(us)
         for n in (1, 2, 12):
             v = rng.normal(size=(n, dim)) * rng.uniform(0.01, 2) + rng.normal(size=dim)
-            poly = jl.Polytope(v.astype(dtype))
+            # tiled to 12 rows (the same set, the same vertex mean): one compile per shape type
+            poly = jl.Polytope(np.tile(v, (12 // n, 1)).astype(dtype))
             ell = jl.EllipsoidShape(rng.uniform(0.1, 1, dim).astype(dtype), rng.normal(size=dim).astype(dtype))
             shapes = [poly, ell, poly + ell, jl.AffineShape(poly, rng.normal(size=(dim, dim)).astype(dtype))]
             if dim == 3:
