@@ -43,22 +43,20 @@ def main(argv=None):
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)  # uniform on SO(3)
     rows = []
     clamp = jax.jit(lambda lim, x: lim.clamp(x))
-    viol = jax.jit(lambda lim, x: lim.violation(x))
-    grad = jax.jit(jax.grad(lambda lim, x: jnp.sum(lim.violation(x)), argnums=1))
+    # the violation and its gradient w.r.t. the rotations, from one compiled program
+    viol_grad = jax.jit(jax.grad(lambda lim, x: (jnp.sum(v := lim.violation(x)), v), argnums=1, has_aux=True))
     for name, lim in shoulder_limits().items():
         c = clamp(lim, q)
-        v = viol(lim, q)
-        jax.block_until_ready(grad(lim, q))
+        g, v = viol_grad(lim, q)
         t0 = time.perf_counter()
         jax.block_until_ready(clamp(lim, q))
         dt = time.perf_counter() - t0
-        g = grad(lim, q)
         rows.append({
             "limit": name,
             "inside_fraction": float(jnp.mean(v <= 1e-6)),
             "mean_violation_deg": float(jnp.rad2deg(jnp.mean(v))),
             "max_violation_deg": float(jnp.rad2deg(jnp.max(v))),
-            "max_violation_after_clamp_deg": float(jnp.rad2deg(jnp.max(viol(lim, c)))),
+            "max_violation_after_clamp_deg": float(jnp.rad2deg(jnp.max(viol_grad(lim, c)[1]))),
             "grad_finite": bool(jnp.all(jnp.isfinite(g))),
             "ns_per_rotation": dt / n * 1e9,
         })
