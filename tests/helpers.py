@@ -1,5 +1,6 @@
-"""Test helpers: tolerances, sign-insensitive comparison, finite differences, jaxpr walks. The
-samplers live in experiments/problems.py (shared with the experiments) and are re-exported here."""
+"""Test helpers: tolerances, sign-insensitive comparison, a limit's outputs (and gradients) from
+one compiled program on padded batches, finite differences, jaxpr walks. The samplers live in
+experiments/problems.py (shared with the experiments) and are re-exported here."""
 
 from __future__ import annotations
 
@@ -30,15 +31,21 @@ _FORWARD = jax.jit(lambda lim, x: (lim.clamp(x), lim.violation(x), lim.contains(
 PAD = 2048  # rows of :func:`forward`'s padded batch: one compile per limit structure and dtype
 
 
-def forward(lim, x, fill=(1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(lim.clamp(x), lim.violation(x), lim.contains(x))`` for rotations ``x (n, 4)``, n <= PAD,
-    as NumPy arrays, computed on x padded to PAD rows with ``fill`` (padded and sliced in NumPy:
-    eager jax ops compile once per shape each), so every batch size shares one compile."""
+def _padded(x, fill=(1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, int]:
+    """Rotations ``x (n, 4)``, n <= PAD, padded to PAD rows with ``fill`` (in NumPy: eager jax ops
+    compile once per shape each), and n."""
     x = np.asarray(x)
     n = x.shape[0]
-    assert x.ndim == 2 and n <= PAD, x.shape
-    pad = np.broadcast_to(np.asarray(fill, x.dtype), (PAD - n, 4))
-    return tuple(np.asarray(a)[:n] for a in _FORWARD(lim, np.concatenate([x, pad])))
+    assert x.ndim == 2 and x.shape[1] == 4 and n <= PAD, x.shape
+    return np.concatenate([x, np.broadcast_to(np.asarray(fill, x.dtype), (PAD - n, 4))]), n
+
+
+def forward(lim, x, fill=(1.0, 0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(lim.clamp(x), lim.violation(x), lim.contains(x))`` for rotations ``x (n, 4)``, n <= PAD,
+    as NumPy arrays, computed on x padded to PAD rows with ``fill``, so every batch size shares
+    one compile."""
+    xp, n = _padded(x, fill)
+    return tuple(np.asarray(a)[:n] for a in _FORWARD(lim, xp))
 
 
 def _forward_and_grad(lim, x, w):
@@ -58,13 +65,10 @@ def forward_and_grad(lim, x) -> tuple:
     random (PAD, 4) array, zero on the padding) w.r.t. the limit and x, from one compiled program
     per limit structure and dtype: ``(clamp, violation, contains, gradient w.r.t. the limit's
     arrays (a list of NumPy arrays, summed over the padded batch), gradient w.r.t. x (n, 4))``."""
-    x = np.asarray(x)
-    n = x.shape[0]
-    assert x.ndim == 2 and n <= PAD, x.shape
-    pad = np.broadcast_to(np.asarray((1.0, 0.0, 0.0, 0.0), x.dtype), (PAD - n, 4))
-    w = np.random.default_rng(2).normal(size=(PAD, 4)).astype(x.dtype)
+    xp, n = _padded(x)
+    w = np.random.default_rng(2).normal(size=(PAD, 4)).astype(xp.dtype)
     w[n:] = 0
-    c, v, inside, g_lim, g_x = _FORWARD_AND_GRAD(lim, np.concatenate([x, pad]), w)
+    c, v, inside, g_lim, g_x = _FORWARD_AND_GRAD(lim, xp, w)
     return (np.asarray(c)[:n], np.asarray(v)[:n], np.asarray(inside)[:n],
             [np.asarray(a) for a in jax.tree_util.tree_leaves(g_lim)], np.asarray(g_x)[:n])
 
