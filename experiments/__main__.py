@@ -47,7 +47,7 @@ def main(argv=None):
     viol_grad = jax.jit(jax.grad(lambda lim, x: (jnp.sum(v := lim.violation(x)), v), argnums=1, has_aux=True))
     for name, lim in shoulder_limits().items():
         c = clamp(lim, q)
-        g, v = viol_grad(lim, q)
+        g, v = jax.block_until_ready(viol_grad(lim, q))  # done before the clamp is timed
         t0 = time.perf_counter()
         jax.block_until_ready(clamp(lim, q))
         dt = time.perf_counter() - t0
