@@ -513,30 +513,32 @@ def test_batch_layouts_match_one_rotation_at_a_time(kind):
         lim = eqx.tree_at(lambda m: [getattr(m, k) for k in lim._event_ndims if getattr(m, k) is not None], lim, fields)
         return lim.clamp(x), lim.violation(x)
 
-    def reference(lim, q):
+    def flattened(lim, q, xp):  # the broadcast batch shape b, and the limit's fields and q over
+        # it, flattened to (prod(b), ...) each (xp: jnp traced, np for the padded reference)
         names = [k for k in lim._event_ndims if getattr(lim, k) is not None]
-        b = jnp.broadcast_shapes(q.shape[:-1], *[getattr(lim, k).shape[: getattr(lim, k).ndim - lim._event_ndims[k]]
-                                                 for k in names])
-        flat = lambda a, e: jnp.broadcast_to(a, b + a.shape[a.ndim - e:]).reshape((-1,) + a.shape[a.ndim - e:])  # noqa: E731
-        fields = [flat(getattr(lim, k), lim._event_ndims[k]) for k in names]
-        c, v = jax.vmap(one, in_axes=(None, 0, 0))(lim, fields, flat(q, 1))
+        arrays = [getattr(lim, k) for k in names] + [q]
+        events = [a.shape[a.ndim - e:] for a, e in zip(arrays, [lim._event_ndims[k] for k in names] + [1])]
+        b = np.broadcast_shapes(*[a.shape[: a.ndim - len(e)] for a, e in zip(arrays, events)])
+        flat = [xp.broadcast_to(a, b + e).reshape((-1,) + e) for a, e in zip(arrays, events)]
+        return names, b, flat[:-1], flat[-1]
+
+    def reference(lim, q):
+        _, b, fields, x = flattened(lim, q, jnp)
+        c, v = jax.vmap(one, in_axes=(None, 0, 0))(lim, fields, x)
         return c.reshape(b + (4,)), v.reshape(b)
 
     one_by_one = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
     def reference_values(lim, q):  # the same, flattened in NumPy and padded to 128 rows (with
         # the first row): one compile per kind instead of one per layout
-        names = [k for k in lim._event_ndims if getattr(lim, k) is not None]
-        arrays = [np.asarray(getattr(lim, k)) for k in names]
-        events = [a.shape[a.ndim - lim._event_ndims[k]:] for a, k in zip(arrays, names)]
-        b = np.broadcast_shapes(q.shape[:-1], *[a.shape[: a.ndim - len(e)] for a, e in zip(arrays, events)])
+        names, b, fields, x = flattened(lim, np.asarray(q), np)
         m = int(np.prod(b))
         if m == 0:
             return np.zeros(b + (4,)), np.zeros(b)
-        flat = [np.broadcast_to(a, b + e).reshape((m,) + e) for a, e in zip(arrays + [np.asarray(q)], events + [(4,)])]
-        padded = [np.concatenate([a, np.repeat(a[:1], 128 - m, 0)]) for a in flat]
-        template = eqx.tree_at(lambda x: [getattr(x, k) for k in names], lim, [a[0] for a in padded[:-1]])
-        c, v = one_by_one(template, padded[:-1], padded[-1])
+        pad = lambda a: np.concatenate([a, np.repeat(a[:1], 128 - m, 0)])  # noqa: E731
+        fields, x = [pad(a) for a in fields], pad(x)
+        template = eqx.tree_at(lambda t: [getattr(t, k) for k in names], lim, [a[0] for a in fields])
+        c, v = one_by_one(template, fields, x)
         return np.asarray(c)[:m].reshape(b + (4,)), np.asarray(v)[:m].reshape(b)
 
     def loss(f, lim, q, w):
