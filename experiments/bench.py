@@ -33,6 +33,9 @@ All figures come from one run on one machine, side by side:
 - a vectorized float64 NumPy ``SwingTwist.clamp`` (qvec space, swing_twist, x axis: what a user
   writes without the library: swing-twist split, twist clamp, 2D ellipse projection by Newton)
   timed on the same data, and its agreement with the JAX result;
+- the same clamp written straightforwardly in JAX (float32, plain Newton, no guards or implicit
+  gradient), with 8 Newton steps and with none, against the library's clamp and the floor in
+  interleaved rounds: what the forward clamp costs on XLA's CPU backend without the library;
 - per limit and dtype at 1e5: ``jit(vmap(clamp))`` (one rotation per example, as solvers are
   written) against ``jit(clamp)`` on the (n, 4) batch, and the same for clamp+VJP, with the
   vmapped clamp's peak memory;
@@ -64,7 +67,7 @@ import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
 from experiments.output import write_results  # noqa: E402
-from experiments.problems import random_quats  # noqa: E402
+from experiments.problems import random_quats, singular_quats  # noqa: E402
 from experiments.timing import best_time, best_times, progress  # noqa: E402
 
 D = np.deg2rad
@@ -626,6 +629,76 @@ def numpy_baseline(n):
     return {"n": n, "numpy_ns": t / n * 1e9, "agreement": rows}
 
 
+def straightforward_clamp(q, twist_lo, twist_hi, a1, a2, newton_steps=8):
+    """What a user would write in JAX without this library, for the issue's target row:
+    ``SwingTwist.clamp`` in qvec space, swing_twist order, twist axis x, on a ``(n, 4)`` batch.
+
+    The steps of :func:`numpy_swing_twist_clamp`, with the twist clamped through its half-angle
+    unit vector (no atan2 / sin / cos per rotation, as the library does), the ellipse by plain
+    Newton on F from the lower bound in a ``fori_loop`` (``newton_steps``; 0: the lower bound
+    alone, the pipeline without the iteration), the output stacked along a leading axis and
+    moved last (XLA's CPU backend emits a minor-axis stack element by element). One guard (the
+    twist's normalization at w = x = 0); no implicit gradient, no fusion-consistency or
+    overflow care, no asymmetric limits. A bound on what the library's forward clamp can cost
+    on XLA's CPU backend, not a replacement for it.
+    """
+    k = jnp.where(q[:, 0] < 0, -1.0, 1.0) / jnp.sqrt(jnp.sum(q * q, -1))
+    w, x, y, z = (q[:, i] * k for i in range(4))
+    n2 = w * w + x * x
+    ok = n2 > np.finfo(q.dtype).eps ** 2
+    inv = jnp.sqrt(jnp.where(ok, n2, 1)) / jnp.where(ok, n2, 1)
+    tw, tx = jnp.where(ok, w * inv, 1), jnp.where(ok, x * inv, 0)
+    sy, sz = y * tw - z * tx, z * tw + y * tx
+    # twist: the nearer end by angle (half angles: φ vs β by the sign of sin(φ − β))
+    lo, hi, mid = twist_lo / 2, twist_hi / 2, (twist_lo + twist_hi) / 4
+    c_lo, s_lo, c_hi, s_hi, c_m, s_m = (np.cos(lo), np.sin(lo), np.cos(hi), np.sin(hi), np.cos(mid), np.sin(mid))
+    above = tx * c_hi - tw * s_hi > 0
+    below = tx * c_lo - tw * s_lo < 0
+    to_hi = jnp.where(above, (mid > 0) | (-tx * s_m - tw * c_m < 0), (mid > 0) & (tx * s_m + tw * c_m < 0))
+    ctw = jnp.where(above | below, jnp.where(to_hi, c_hi, c_lo), tw)
+    ctx = jnp.where(above | below, jnp.where(to_hi, s_hi, s_lo), tx)
+    ra, rb = np.sin(a1 / 2), np.sin(a2 / 2)
+    py, pz = jnp.abs(sy), jnp.abs(sz)
+    out = (py / ra) ** 2 + (pz / rb) ** 2 > 1
+    t = jnp.maximum(0, jnp.maximum(ra * py - ra * ra, rb * pz - rb * rb))
+
+    def step(_, t):
+        iy, iz = 1 / (ra * ra + t), 1 / (rb * rb + t)
+        ey, ez = ra * py * iy, rb * pz * iz
+        df = -2 * (ey * ey * iy + ez * ez * iz)
+        return t - (ey * ey + ez * ez - 1) / jnp.where(df < 0, df, -1)
+
+    t = jax.lax.fori_loop(0, newton_steps, step, t)
+    cy = jnp.where(out, ra * ra * py / (ra * ra + t), py) * jnp.sign(sy)
+    cz = jnp.where(out, rb * rb * pz / (rb * rb + t), pz) * jnp.sign(sz)
+    cw = jnp.sqrt(jnp.maximum(0, 1 - cy * cy - cz * cz))
+    cols = [cw * ctw, cw * ctx, cy * ctw + cz * ctx, cz * ctw - cy * ctx]
+    return jnp.moveaxis(jnp.stack(cols, 0), 0, -1)
+
+
+def straightforward_baseline(n: int, reps: int) -> dict:
+    """:func:`straightforward_clamp` (8 Newton steps, and none) against the library's clamp and
+    the floor, float32, in interleaved rounds on the same data; and its agreement (up to sign)."""
+    lo, hi, a1, a2 = D(-60), D(90), D(100), D(70)
+    q = _data(n, np.float32)
+    lim = jl.SwingTwist((lo, hi), (a1, a2))
+    plain = jax.jit(lambda x: straightforward_clamp(x, lo, hi, a1, a2))
+    bare = jax.jit(lambda x: straightforward_clamp(x, lo, hi, a1, a2, newton_steps=0))
+    clamp, floor = jax.jit(_clamp_of), jax.jit(floor_fn)
+    calls = [(floor, (q,)), (clamp, (lim, q)), (plain, (q,)), (bare, (q,))]
+    jax.block_until_ready([f(*a) for f, a in calls])
+    t_f, t_c, t_p, t_b = best_times(calls, reps=reps)
+    def diff(x):  # per rotation, up to sign
+        a, b = np.asarray(plain(x), np.float64), np.asarray(clamp(lim, x), np.float64)
+        return np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1))
+
+    sing = diff(jnp.asarray(singular_quats(), np.float32))
+    return {"n": n, "dtype": "float32", "floor_ns": t_f / n * 1e9, "library_ns": t_c / n * 1e9,
+            "straightforward_ns": t_p / n * 1e9, "straightforward_no_newton_ns": t_b / n * 1e9,
+            "max_abs_diff_vs_library": float(diff(q).max()), "singular_set": int(sing.size),
+            "singular_set_differing": int((sing > 1e-4).sum())}
+
+
 # ----------------------------------------------------------------------------- scaling
 
 
@@ -719,6 +792,8 @@ def main(argv=None):
           for dt in (np.float32, np.float64)]
     progress("vmap over rotations")
     base = numpy_baseline(1000 if quick else 1_000_000)
+    plain = straightforward_baseline(1000 if quick else 1_000_000, 2 if quick else 9)
+    progress("NumPy and straightforward JAX baselines")
     by_n, by_j = scaling([1, 1000] if quick else [10**k for k in range(8)],
                          [1, 4] if quick else [1, 2, 4, 8, 16, 32, 64])
 
@@ -821,6 +896,14 @@ def main(argv=None):
     print(f"\nNumPy float64 SwingTwist.clamp (qvec, vectorized, 20 Newton steps), n = {base['n']}: "
           f"{base['numpy_ns']:.1f} ns/rotation; max |JAX − NumPy| "
           + ", ".join(f"{a['dtype']} {a['max_abs_diff_vs_numpy']:.1e}" for a in base["agreement"]))
+    print(f"\nstraightforward JAX SwingTwist.clamp (qvec, float32, n = {plain['n']}, the issue's target row written "
+          "without the library's guards and gradients; interleaved rounds), ns/rotation: floor "
+          f"{plain['floor_ns']:.2f}, library {plain['library_ns']:.1f}, straightforward (8 plain Newton steps) "
+          f"{plain['straightforward_ns']:.1f}, the same without the Newton iteration "
+          f"{plain['straightforward_no_newton_ns']:.1f}; max |straightforward − library| "
+          f"{plain['max_abs_diff_vs_library']:.1e} on uniform rotations; on the singular set (identity, "
+          "angles at and near π, w = 0, w = x = 0, gimbal locks) it differs by more than 1e-4 on "
+          f"{plain['singular_set_differing']} of {plain['singular_set']} rotations")
     print("\nscaling, SwingTwist qvec float32: n, clamp ns/rot, floor ns/rot")
     for r in by_n:
         print(f"  {r['n']:>9} {r['clamp_s'] / r['n'] * 1e9:10.1f} {r['floor_s'] / r['n'] * 1e9:8.2f}")
@@ -832,8 +915,8 @@ def main(argv=None):
 
     out = {"device": jax.devices()[0].device_kind, "rows": rows, "compile_latency": lat,
            "dispatch_reference": dispatch, "small_loop_option": SMALL_LOOP_OPTION,
-           "small_loop_probe_hoisted": probe, "numpy": base, "float32_no_mmap": alloc["no_mmap"],
-           "float32_hugetlb": alloc["hugetlb"], "kernel_profile": prof, "vmap": vm,
+           "small_loop_probe_hoisted": probe, "numpy": base, "straightforward_jax": plain,
+           "float32_no_mmap": alloc["no_mmap"], "float32_hugetlb": alloc["hugetlb"], "kernel_profile": prof, "vmap": vm,
            "scaling_n": by_n, "scaling_joints": by_j, "quick": quick}
     def draw(plt):
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))

@@ -1,5 +1,5 @@
-"""Closest point of an elliptical disk / solid ellipsoid, by safeguarded Newton, with implicit
-gradients.
+"""Closest point of an elliptical disk / solid ellipsoid, by monotone (safeguarded) Newton, with
+implicit gradients.
 
 For a point p outside the ellipse (ellipsoid) with semi-axes r_i, the closest boundary point is
 ``c_i = r_i² p_i / (r_i² + t*)`` where t* > 0 is the root of the secular function
@@ -8,21 +8,30 @@ For a point p outside the ellipse (ellipsoid) with semi-axes r_i, the closest bo
 
 Solver (see ../shared/NUMERICS.md for the measurements behind it): Newton on *concave increasing
 transforms* of F, whose Newton steps from the left never pass the root, so the iteration is
-monotone and cannot reach the pole t = −min r². Each step takes the largest of the safe steps
-of the transforms, one per non-empty subset I of the axes,
-
-    Ψ_I(t) = (Σ_{i∈I} A_i)^(−1/2) − (1 − Σ_{j∉I} A_j)^(−1/2)
-
-(Ψ_all = S^(−1/2) − 1 with S = Σ A_i; Ψ_{i} is linear in t when only axis i carries weight), each
-valid where its square roots are. The iteration starts at the lower bound
+monotone and cannot reach the pole t = −min r². The iteration starts at the lower bound
 lo = max(0, max_i(r_i|p_i| − r_i²)) <= t*, so every step is taken from the left and stays left of
 the root, and nothing but t changes from step to step (each step is floored at 0, which only
-acts on points inside, see below). At lo, S >= 1 for a point outside, so Ψ_all is valid there
-and the first step is never 0. Steps to the rounding floor on the hard sets
-(bench_projection, 1.25·10^6 points), float32 / float64: 2D 6 / 7, 3D 8 / 9, against 6 / 8 and
-9 / 10 step evaluations for the earlier start (a first step from hi = |r ∘ p|, every step
-clipped to [lo, hi]). The warm start (``t0``) may lie right of the root, where a step can land
-far left, so that path clips every step to [lo, hi].
+acts on points inside, see below). Two kinds of step:
+
+- the *max-of-transforms* step takes the largest of the safe steps of the transforms, one per
+  non-empty subset I of the axes,
+
+      Ψ_I(t) = (Σ_{i∈I} A_i)^(−1/2) − (1 − Σ_{j∉I} A_j)^(−1/2)
+
+  (Ψ_all = S^(−1/2) − 1 with S = Σ A_i; Ψ_{i} is linear in t when only axis i carries weight),
+  each valid where its square roots are. At lo, S >= 1 for a point outside, so Ψ_all is valid
+  there and the step is never 0;
+- the *H step* is the Newton step of Ψ_all = H alone: one square root instead of three (2D) or
+  ten (3D).
+
+In 2D the first two steps are max-of-transforms steps and the rest are H steps; in 3D all are H
+steps. (The per-axis transforms put points near an axis of an eccentric ellipse next to their
+root at once, which H alone reaches only in a few more steps; in 3D the step with all 7 subsets
+costs about three H steps and saves one.) Steps to the rounding floor on the hard sets
+(bench_projection, 1.25·10^6 points), float32 / float64: 2D 2 + 5 / 2 + 6, 3D 8 / 10, against
+5 / 7 and 8 / 9 max-of-transforms steps alone, each of which costs about two (2D) or three (3D)
+H steps. The warm start (``t0``) may lie right of the root, where a step can land far left, so
+that path clips every step to [lo, hi].
 
 A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop); the default
 counts were chosen from the worst case measured by ``experiments.bench_projection`` on the hard
@@ -63,12 +72,14 @@ __all__ = [
     "default_steps",
 ]
 
-# Fixed Newton step counts from lo, by (dimension, dtype): the smallest count that reaches the
-# rounding floor on 1.25·10^6 hard-set points (2D 6 / 7, 3D 8 / 9 in float32 / float64; measured
-# by experiments.bench_projection, whose table lists the error at every count), plus one step of
-# margin; none for 2D float32, where 5 steps already reach 4.1e-7 of the largest radius against
-# a floor of 3.1e-7. One step costs ~1 ns per point of the 2D float32 projection at 10^6 points.
-_STEPS = {(2, "float32"): 6, (2, "float64"): 8, (3, "float32"): 9, (3, "float64"): 10}
+# Fixed Newton step counts from lo, by (dimension, dtype), in the schedule of _FIRST: the smallest
+# count that reaches the rounding floor on 1.25·10^6 hard-set points (2D 7 / 8, 3D 8 / 10 in
+# float32 / float64; measured by experiments.bench_projection, whose table lists the error at
+# every count), plus one step of margin. In-process A/B against the earlier 6 / 8 and 9 / 10
+# max-of-transforms steps, ns per rotation, best of 7 in each of 3 alternating rounds (10^6
+# float32, 10^5 float64 rotations): SwingTwist qvec clamp 13.8-14.9 -> 13.1-16.8 (float32),
+# 24.5-26.7 -> 20.2-20.9 (float64); Ellipsoid 27.5-29.6 -> 16.4-18.5 and 47.5-90.8 -> 18.2-19.1.
+_STEPS = {(2, "float32"): 8, (2, "float64"): 9, (3, "float32"): 9, (3, "float64"): 11}
 
 
 def default_steps(dim: int, dtype) -> int:
@@ -112,7 +123,8 @@ def _bounds(pa: list[Array], r: list[Array]) -> tuple[Array, Array]:
 
 
 def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
-    """One max-of-concave-transforms Newton step (forward only), unclipped.
+    """One max-of-concave-transforms Newton step (forward only), unclipped: the first two steps in
+    2D (see :data:`_FIRST`).
 
     With σ = sqrt(S_I), τ = sqrt(1 − S_O) and w_I = Σ_I A_i/(r_i² + t), the Newton step of
     Ψ_I = 1/σ − 1/τ is −Ψ_I/Ψ_I' = (σ − τ)·σ²τ² / (w_I τ³ + w_O σ³): written in σ and τ it needs
@@ -159,6 +171,34 @@ def _step(t: Array, pa: list[Array], r: list[Array]) -> Array:
     return t + jnp.where(jnp.isneginf(best), 0, best)
 
 
+def _h_step(t: Array, pa: list[Array], r: list[Array]) -> Array:
+    """One Newton step on H(t) = S(t)^(−1/2) − 1 (forward only), unclipped: with
+    ρ_i = r_i p_i / (r_i² + t), S = Σ ρ_i² and D = Σ ρ_i² / (r_i² + t) = −S'/2, the step
+    −H/H' is S (√S − 1) / D. H is concave and increasing with F's root, so from the left of the
+    root the step never passes it. One square root and three divides in 2D (four in 3D), against
+    the max-of-transforms step's 3 and 5 (2D) or 10 and 10 (3D): about half (2D) or a third (3D)
+    of its time. D > 0 wherever p ≠ 0, and left
+    of the root (S >= 1) every ρ_i <= 1 at t >= lo, so nothing overflows; D = 0 (p = 0) keeps t.
+    """
+    inv = [_shared(1 / (ri * ri + t)) for ri in r]
+    a = [x * x for x in (_shared(ri * pi * di) for ri, pi, di in zip(r, pa, inv))]
+    s = sum(a)
+    d = sum(ai * di for ai, di in zip(a, inv))
+    ok = d > 0
+    return t + jnp.where(ok, s * (_shared(jnp.sqrt(s)) - 1) / jnp.where(ok, d, 1), 0)
+
+
+# How many of the fixed steps, by dimension, are max-of-transforms steps (:func:`_step`); the
+# rest are H steps (:func:`_h_step`). From experiments.bench_projection's hard sets (1.25·10^6
+# points, float32 / float64): in 2D two max-of-transforms steps and then H steps reach the
+# rounding floor in 2 + 5 / 2 + 6 steps (one first step: 1 + 6 / 1 + 8), against 5 / 7
+# max-of-transforms steps or 9 / 11 H steps alone. Two, not one: XLA removes a loop of one
+# trip, and that step, fused with the strided reads of an EllipticCylinder's quaternion
+# vector, ran at ~9 ns per rotation (its clamp 55-59 -> 69-75 ns at 10^6 float32). In 3D the
+# max-of-transforms step (7 subsets) costs about three H steps and saves one: all are H steps.
+_FIRST = {2: 2, 3: 0}
+
+
 def _solve(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int) -> Array:
     if n_steps < 2:
         # XLA removes a loop of one trip and fused the step into every consumer of t; stored, it
@@ -174,12 +214,20 @@ def _solve_loop(pa: list[Array], r: list[Array], t0: Array | None, n_steps: int)
         # arrays (r_i², r_i|p_i|), where the clipped form also carried lo and hi.
         # An inside point starts at lo = 0, right of (or at) the root t* <= 0, where every step
         # is <= 0 (each transform is concave and increasing, with the same root): t stays 0.
-        return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.maximum(_step(t, pa, r), 0), _cold_start(pa, r))
-    lo, hi = _bounds(pa, r)
-    # Inside points start at 0 (a previous frame's t would move them); a close call either way
-    # is a point at the boundary, where t* = 0 to rounding.
-    t = jnp.where(_inside(pa, r), 0, jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi))
-    return jax.lax.fori_loop(0, n_steps, lambda _, t: jnp.clip(_step(t, pa, r), lo, hi), t)
+        t = _cold_start(pa, r)
+        keep = lambda t: jnp.maximum(t, 0)  # noqa: E731
+    else:
+        lo, hi = _bounds(pa, r)
+        # Inside points start at 0 (a previous frame's t would move them); a close call either
+        # way is a point at the boundary, where t* = 0 to rounding.
+        t = jnp.where(_inside(pa, r), 0, jnp.clip(jnp.where(jnp.isfinite(t0), t0, lo), lo, hi))
+        keep = lambda t: jnp.clip(t, lo, hi)  # noqa: E731
+    first = min(n_steps, _FIRST[len(pa)])
+    if first:
+        t = jax.lax.fori_loop(0, first, lambda _, t: keep(_step(t, pa, r)), t)
+    if n_steps > first:
+        t = jax.lax.fori_loop(0, n_steps - first, lambda _, t: keep(_h_step(t, pa, r)), t)
+    return t
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
@@ -403,7 +451,7 @@ def projection_stats(
 
     def body(state):
         t, steps, k, done = state
-        tn = jnp.maximum(_step(t, pa, r), 0)
+        tn = jnp.maximum(jnp.where(k < _FIRST[n], _step(t, pa, r), _h_step(t, pa, r)), 0)
         # The iteration is monotone from the left, so a step that does not increase t by more
         # than rounding noise (16 eps (min r² + t), measured) has converged.
         moved = (tn - t) > 16 * eps * (dmin + t)

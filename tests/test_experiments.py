@@ -10,6 +10,7 @@ import jaxlimits as jl
 from experiments import __main__ as demo
 from experiments import bench, bench_convex, bench_projection
 from experiments.output import RESULTS
+from jaxlimits._projection import _FIRST
 
 
 def test_demo_quick():
@@ -58,6 +59,10 @@ def test_bench_quick():
             assert 0 < r["clamp_flops"] < r["vjp_flops"]
     for a in res["numpy"]["agreement"]:
         assert a["max_abs_diff_vs_numpy"] <= (1e-5 if a["dtype"] == "float32" else 1e-12)
+    # the straightforward JAX clamp is the same clamp (float32 rounding), timed beside the library's
+    sf = res["straightforward_jax"]
+    assert sf["max_abs_diff_vs_library"] <= 1e-5
+    assert min(sf["floor_ns"], sf["library_ns"], sf["straightforward_ns"], sf["straightforward_no_newton_ns"]) > 0
     assert len(res["scaling_n"]) == 2 and [r["joints"] for r in res["scaling_joints"]][-1] == "per rotation"
     assert len(res["scaling_joints"]) == 3
     assert all(r["ns_per_rotation"] > 0 and r["one_limit_ns_per_rotation"] > 0 for r in res["scaling_joints"])
@@ -88,12 +93,15 @@ def test_bench_quick():
         fl, cl, vj = pr["floor"], pr["clamp"], pr["clamp+VJP"]
         assert fl["kernels"] == len(fl["rows"]) == 1 and fl["bytes_per_rotation"] == 32
         assert 1 < cl["kernels"] < vj["kernels"] and cl["kernels_in_loops"] >= 1
-        assert max(r["runs"] for r in cl["rows"]) == jl.default_steps(2, np.float32)
+        # the 2D Newton iteration: a loop of two max-of-transforms steps (5 divides and 3 square
+        # roots each: three transforms), then a loop of H steps (3 and 1)
+        steps, first = jl.default_steps(2, np.float32), _FIRST[2]
+        assert {first, steps - first} <= {r["runs"] for r in cl["rows"] if r["in_loop"]}
         # operations per rotation from the HLO: the floor's 4 multiplies; the clamp's Newton
-        # steps have 5 divides and 3 square roots each (2D, three transforms), and more besides
+        # steps, and more besides
         assert fl["ops_per_rotation"] == {"divide": 0, "sqrt": 0, "transcendental": 0, "other": 4}
-        steps = jl.default_steps(2, np.float32)
-        assert cl["ops_per_rotation"]["divide"] > 5 * steps and cl["ops_per_rotation"]["sqrt"] > 3 * steps
+        assert cl["ops_per_rotation"]["divide"] > 5 * first + 3 * (steps - first)
+        assert cl["ops_per_rotation"]["sqrt"] > 3 * first + (steps - first)
         assert vj["ops_per_rotation"]["other"] > cl["ops_per_rotation"]["other"] > 0
         for p in (fl, cl, vj):
             assert p["rows"] and all(r["ns"] > 0 and r["runs"] >= 1 for r in p["rows"])

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 
 import jaxlimits as jl
 from experiments.problems import KINDS, make_limit
+from jaxlimits._projection import _FIRST
 
 PI = np.pi
 
@@ -618,11 +619,13 @@ def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
         n_grad = scan_lengths(grad_jaxpr)
         assert (5 in n_grad) == in_pieces and 5 not in n_value, (kind, qb, pb, n_value, n_grad)
         if in_pieces:
-            # SwingTwist's pieces take the value's Newton multipliers: no Newton loop (a scan of
-            # default_steps = 8) inside the pieces' scan; EllipticCylinder's solve their own
+            # SwingTwist's pieces take the value's Newton multipliers: no Newton loop (the scan
+            # of its H steps, default_steps − _FIRST[2] = 7) inside the pieces' scan;
+            # EllipticCylinder's solve their own
+            h_steps = jl.default_steps(2, q.dtype) - _FIRST[2]
             inner = [scan_lengths(e.params["jaxpr"]) for e in eqns(grad_jaxpr)
                      if e.primitive.name == "scan" and e.params["length"] == 5]
-            assert inner and all((jl.default_steps(2, q.dtype) in n) == (kind != "SwingTwist") for n in inner), inner
+            assert inner and all((h_steps in n) == (kind != "SwingTwist") for n in inner), inner
         if not in_pieces or kind != "SwingTwist":
             continue
         got = jax.jit(every)(lim, q)
