@@ -62,7 +62,6 @@ from ._quaternion import (
     _jit_when_eager,
     _lead_sign,
     _limit_constant,
-    _materialized,
     _mul_sparse,
     _quat,
     _rsqrt,
@@ -1082,8 +1081,19 @@ class Ellipsoid(JointLimit):
 
     def _clamp(self, q):
         c = project_ellipsoid(q[..., 1:], _limit_constant(jnp.sin(self.angles.astype(q.dtype) / 2)))
-        # c's cotangent stored once: each of the three dp_i cotangents had recomputed it
-        return _materialized(_vec_to_quat_onto_ball(_stored_tangent(c)))  # A/B: f32 95–119 -> 79–110 ns, f64 314 -> 286
+        # c's cotangents stored once: each of the three dp_i cotangents had recomputed them (A/B:
+        # f32 95–119 -> 79–110 ns, f64 314 -> 286). Onto the unit ball and w per component, the
+        # output through _stacked: written on (..., 3) arrays and stored by _materialized, the
+        # transposes of the broadcasts, the sum and the stack were (..., 3) pads, a reduction
+        # and an identity product (YNNPACK kernels). Alternating processes, 10^6 rotations, clamp
+        # + VJP: float32 69.9–76.7 -> 57.1–62.7 ns, float64 149.8–159.2 -> 124.8–141.9; the
+        # clamp unchanged (16–22 and 42–49 ns), its gradients bit-identical.
+        cs = [_stored_tangent(x) for x in jnp.unstack(c, axis=-1)]
+        n2 = sum(x * x for x in cs)
+        big = n2 > 1
+        k = jnp.where(big, _rsqrt(jnp.where(big, n2, 1)), 1)
+        cs = [x * k for x in cs]
+        return _stacked(_qvec_w(sum(x * x for x in cs)), *cs)
 
 
 # ----------------------------------------------------------------------------- convex hulls (GJK)

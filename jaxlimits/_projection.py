@@ -29,7 +29,7 @@ steps. (The per-axis transforms put points near an axis of an eccentric ellipse 
 root at once, which H alone reaches only in a few more steps; in 3D the step with all 7 subsets
 costs about three H steps and saves one.) Steps to the rounding floor on the hard sets
 (bench_projection, 1.25·10^6 points), float32 / float64: 2D 2 + 5 / 2 + 6, 3D 8 / 10, against
-5 / 7 and 8 / 9 max-of-transforms steps alone, each of which costs about two (2D) or three (3D)
+6 / 7 and 8 / 9 max-of-transforms steps alone, each of which costs about two (2D) or three (3D)
 H steps. The warm start (``t0``) may lie right of the root, where a step can land far left, so
 that path clips every step to [lo, hi].
 
@@ -191,7 +191,7 @@ def _h_step(t: Array, pa: list[Array], r: list[Array]) -> Array:
 # How many of the fixed steps, by dimension, are max-of-transforms steps (:func:`_step`); the
 # rest are H steps (:func:`_h_step`). From experiments.bench_projection's hard sets (1.25·10^6
 # points, float32 / float64): in 2D two max-of-transforms steps and then H steps reach the
-# rounding floor in 2 + 5 / 2 + 6 steps (one first step: 1 + 6 / 1 + 8), against 5 / 7
+# rounding floor in 2 + 5 / 2 + 6 steps (one first step: 1 + 6 / 1 + 8), against 6 / 7
 # max-of-transforms steps or 9 / 11 H steps alone. Two, not one: XLA removes a loop of one
 # trip, and that step, fused with the strided reads of an EllipticCylinder's quaternion
 # vector, ran at ~9 ns per rotation (its clamp 55-59 -> 69-75 ns at 10^6 float32). In 3D the
