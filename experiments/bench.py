@@ -51,6 +51,7 @@ import argparse
 import glob
 import gzip
 import json
+import math
 import os
 import re
 import subprocess
@@ -642,22 +643,25 @@ def straightforward_clamp(q, twist_lo, twist_hi, a1, a2, newton_steps=8):
     overflow care, no asymmetric limits. A bound on what the library's forward clamp can cost
     on XLA's CPU backend, not a replacement for it.
     """
-    k = jnp.where(q[:, 0] < 0, -1.0, 1.0) / jnp.sqrt(jnp.sum(q * q, -1))
+    f = q.dtype.type  # a where of two Python floats alone would be float64
+    k = jnp.where(q[:, 0] < 0, f(-1), f(1)) / jnp.sqrt(jnp.sum(q * q, -1))
     w, x, y, z = (q[:, i] * k for i in range(4))
     n2 = w * w + x * x
-    ok = n2 > np.finfo(q.dtype).eps ** 2
+    ok = n2 > float(np.finfo(q.dtype).eps) ** 2
     inv = jnp.sqrt(jnp.where(ok, n2, 1)) / jnp.where(ok, n2, 1)
     tw, tx = jnp.where(ok, w * inv, 1), jnp.where(ok, x * inv, 0)
     sy, sz = y * tw - z * tx, z * tw + y * tx
-    # twist: the nearer end by angle (half angles: φ vs β by the sign of sin(φ − β))
-    lo, hi, mid = twist_lo / 2, twist_hi / 2, (twist_lo + twist_hi) / 4
-    c_lo, s_lo, c_hi, s_hi, c_m, s_m = (np.cos(lo), np.sin(lo), np.cos(hi), np.sin(hi), np.cos(mid), np.sin(mid))
+    # twist: the nearer end by angle (half angles: φ vs β by the sign of sin(φ − β)); the limit's
+    # numbers as Python floats, which keep q's dtype (NumPy float64 scalars would promote it)
+    lo, hi, mid = float(twist_lo) / 2, float(twist_hi) / 2, (float(twist_lo) + float(twist_hi)) / 4
+    c_lo, s_lo, c_hi, s_hi, c_m, s_m = (math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), math.cos(mid),
+                                        math.sin(mid))
     above = tx * c_hi - tw * s_hi > 0
     below = tx * c_lo - tw * s_lo < 0
     to_hi = jnp.where(above, (mid > 0) | (-tx * s_m - tw * c_m < 0), (mid > 0) & (tx * s_m + tw * c_m < 0))
-    ctw = jnp.where(above | below, jnp.where(to_hi, c_hi, c_lo), tw)
-    ctx = jnp.where(above | below, jnp.where(to_hi, s_hi, s_lo), tx)
-    ra, rb = np.sin(a1 / 2), np.sin(a2 / 2)
+    ctw = jnp.where(above | below, jnp.where(to_hi, f(c_hi), f(c_lo)), tw)
+    ctx = jnp.where(above | below, jnp.where(to_hi, f(s_hi), f(s_lo)), tx)
+    ra, rb = math.sin(float(a1) / 2), math.sin(float(a2) / 2)
     py, pz = jnp.abs(sy), jnp.abs(sz)
     out = (py / ra) ** 2 + (pz / rb) ** 2 > 1
     t = jnp.maximum(0, jnp.maximum(ra * py - ra * ra, rb * pz - rb * rb))
