@@ -84,7 +84,8 @@ _STEPS = {(2, "float32"): 8, (2, "float64"): 9, (3, "float32"): 9, (3, "float64"
 
 def default_steps(dim: int, dtype) -> int:
     """Fixed Newton step count used by :func:`project_ellipse` (dim 2) / ellipsoid (dim 3); the
-    steps start at the lower bound of the multiplier."""
+    steps start at the lower bound of the multiplier (2D: two max-of-transforms steps, then H
+    steps; 3D: H steps)."""
     name = jnp.dtype(dtype).name
     return _STEPS[(dim, "float64" if name == "float64" else "float32")]
 
@@ -378,8 +379,9 @@ def project_ellipse(
     Args:
         point: ``(..., 2)``.
         radii: ``(..., 2)`` semi-axes, > 0 (non-positive radii give NaN). Broadcasts with point.
-        n_steps: number of Newton steps (from the lower bound); default per dtype
-            (:func:`default_steps`).
+        n_steps: number of Newton steps (from the lower bound; the first two are
+            max-of-transforms steps, the rest H steps, see the module docstring); default per
+            dtype (:func:`default_steps`).
 
     Returns:
         ``(..., 2)``: ``point`` itself if inside or on the boundary, else the closest boundary
