@@ -395,7 +395,7 @@ def project_ellipsoid(
     point: ArrayLike, radii: ArrayLike, *, n_steps: int | None = None
 ) -> Float[Array, "*batch 3"]:
     """Closest point of the solid ellipsoid ``Σ (c_i/r_i)² <= 1``; as :func:`project_ellipse`
-    with ``(..., 3)`` shapes."""
+    with ``(..., 3)`` shapes, and all of its Newton steps H steps."""
     return _project(point, radii, None, n_steps, 3)[0]
 
 
