@@ -1,5 +1,6 @@
-"""Ellipse / ellipsoid projection: accuracy against the bisection reference, step counts, and
-ns per point (forward, forward+VJP) for the fixed-step solver and the optimistix route.
+"""Ellipse / ellipsoid projection: accuracy against the bisection reference (the hard, well,
+degenerate and flat sets of experiments.problems, and flatter shapes than the defaults are set
+for), step counts, and ns per point (forward, forward+VJP) for the fixed-step solver and the optimistix route.
 
     python -m experiments.bench_projection [--quick]
 
@@ -19,13 +20,37 @@ import numpy as np  # noqa: E402
 
 import jaxlimits as jl  # noqa: E402
 from experiments.output import write_results  # noqa: E402
-from experiments.problems import degenerate_set, hard_set, project_bisection, well_set  # noqa: E402
+from experiments.problems import degenerate_set, flat_set, hard_set, project_bisection, well_set  # noqa: E402
 from experiments.timing import best_time, progress  # noqa: E402
+
+# Radius ratios flatter than the hard sets' 1e-3, where the default step counts may stop short
+FLATTER = (1e-4, 1e-6)
+
+
+def _err(dim, dtype, p, r, ns):
+    """Max closest-point error / max r of the fixed-step projection against bisection (p, r
+    already rounded to dtype)."""
+    proj = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
+    c = np.asarray(jax.jit(lambda a, b: proj(a, b, n_steps=ns))(jnp.asarray(p, dtype), jnp.asarray(r, dtype)),
+                   np.float64)
+    return float((np.abs(c - project_bisection(p, r)).max(-1) / r.max(-1)).max())
+
+
+def flatter(dim, dtype, n, seed=0):
+    """flat_set at the ratios FLATTER: the error at the default step count and at a few more."""
+    out = {}
+    default = jl.default_steps(dim, dtype)
+    for k, ratio in enumerate(FLATTER):
+        p, r = (x.astype(dtype).astype(np.float64) for x in flat_set(n, dim, seed + 10 + k, ratio))
+        progress(f"flatter dim={dim} {np.dtype(dtype).name} ratio={ratio:g} n={n}")
+        out[f"{ratio:g}"] = {ns: _err(dim, dtype, p, r, ns) for ns in range(default, default + 5)}
+    return out
 
 
 def accuracy(dim, dtype, n, seed=0, quick=False):
     """Max error / max(r) vs bisection and the smallest fixed step count reaching the floor."""
-    sets = [hard_set(n, dim, seed), well_set(n // 4, dim, seed + 1), degenerate_set(dim, dtype)]
+    sets = [hard_set(n, dim, seed), well_set(n // 4, dim, seed + 1), degenerate_set(dim, dtype),
+            flat_set(n, dim, seed + 2)]
     p = np.concatenate([s[0] for s in sets]).astype(dtype).astype(np.float64)
     r = np.concatenate([s[1] for s in sets]).astype(dtype).astype(np.float64)
     progress(f"bisection reference dim={dim} {np.dtype(dtype).name} n={len(p)}")
@@ -33,7 +58,7 @@ def accuracy(dim, dtype, n, seed=0, quick=False):
     pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
     per_steps = {}
     default = jl.default_steps(dim, dtype)
-    for ns in ([default - 1, default] if quick else range(3, default + 2)):
+    for ns in ([default - 1, default] if quick else range(3, default + 3)):
         c = np.asarray(jax.jit(lambda a, b: (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(
             a, b, n_steps=ns))(pj, rj), np.float64)
         per_steps[ns] = float((np.abs(c - ref).max(-1) / r.max(-1)).max())
@@ -101,6 +126,7 @@ def main(argv=None):
         for dtype in (np.float32, np.float64):
             row = {"dim": dim, "dtype": np.dtype(dtype).name}
             row.update(accuracy(dim, dtype, n_acc, quick=args.quick))
+            row["flatter_err_by_steps"] = flatter(dim, dtype, n_acc // 4)
             progress(f"timing dim={dim} {row['dtype']}")
             row.update(timing(dim, dtype, n_time))
             results["rows"].append(row)
@@ -118,6 +144,11 @@ def main(argv=None):
     for r in results["rows"]:
         print(f"  dim {r['dim']} {r['dtype']}: " + ", ".join(
             f"{k}: {v:.1e}" for k, v in r["err_by_fixed_steps"].items()))
+    print("flatter than the hard sets (flat_set, smallest / largest radius down to the ratio), max err / max r "
+          "at the default step count and after:")
+    for r in results["rows"]:
+        for ratio, e in r["flatter_err_by_steps"].items():
+            print(f"  dim {r['dim']} {r['dtype']} ratio {ratio}: " + ", ".join(f"{k}: {v:.1e}" for k, v in e.items()))
     def draw(plt):
         fig, ax = plt.subplots(figsize=(6, 4))
         for r in results["rows"]:
@@ -126,7 +157,7 @@ def main(argv=None):
                         "o-", label=f"{r['dim']}D {r['dtype']}")
         ax.set_xlabel("fixed Newton steps (from the lower bound)")
         ax.set_ylabel("max closest-point error / max r")
-        ax.set_title("Projection accuracy vs step count (hard set)")
+        ax.set_title("Projection accuracy vs step count (hard and flat sets)")
         ax.legend()
         return fig
 

@@ -66,6 +66,32 @@ def hard_set(n: int, dim: int, seed: int = 0):
     return p, r
 
 
+def flat_set(n: int, dim: int, seed: int = 0, min_ratio: float = 1e-3):
+    """Flat ellipses / ellipsoids, the slow case of the Newton iteration: one radius (random axis)
+    a ratio ``min_ratio``–1 (log-uniform) of the largest, the others in [0.2, 1]. Half the points
+    uniform in the ball of radius 1.5·max(r) (what a random rotation's quaternion vector is to a
+    limit with one small angle); half over the flat face next to the rim: along the small axis
+    1–10^4 of its radius, in the others a point of the rim scaled by 1 ± (1e-6–1e-1). There the
+    root t* lies up to ~10^4 times the start lo, and the steps from lo gain a factor ~1.5 each
+    until they near it (jaxlimits/_projection.py). Returns float64 ``(point, radii)``, each ``(n, dim)``."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.2, 1, (n, dim))
+    small = rng.integers(0, dim, n)
+    r[np.arange(n), small] = r.max(1) * 10 ** rng.uniform(np.log10(min_ratio), 0, n)
+    rmax = r.max(1)
+    d = rng.normal(size=(n, dim))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * (1.5 * rmax * rng.uniform(0, 1, n) ** (1 / dim))[:, None]
+    rim = rng.uniform(size=n) < 0.5
+    big = np.arange(dim)[None, :] != small[:, None]
+    e = np.where(big, d, 0.0)
+    e /= np.sqrt(np.sum((e / r) ** 2, 1, keepdims=True))  # on the rim: the boundary of the section
+    e *= 1 + np.where(rng.uniform(size=(n, 1)) < 0.5, 1, -1) * 10 ** rng.uniform(-6, -1, (n, 1))
+    up = np.sign(d) * r * 10 ** rng.uniform(0, 4, (n, 1))
+    p[rim] = np.where(big[rim], e[rim], up[rim])
+    return p, r
+
+
 def well_set(n: int, dim: int, seed: int = 0):
     """Well-conditioned problems: radii in [0.2, 1], points within distance 1 of the ellipse."""
     rng = np.random.default_rng(seed)

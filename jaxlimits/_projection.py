@@ -27,15 +27,20 @@ acts on points inside, see below). Two kinds of step:
 In 2D the first two steps are max-of-transforms steps and the rest are H steps; in 3D all are H
 steps. (The per-axis transforms put points near an axis of an eccentric ellipse next to their
 root at once, which H alone reaches only in a few more steps; in 3D the step with all 7 subsets
-costs about three H steps and saves one.) Steps to the rounding floor on the hard sets
-(bench_projection, 1.25·10^6 points), float32 / float64: 2D 2 + 5 / 2 + 6, 3D 8 / 10, against
-6 / 7 and 8 / 9 max-of-transforms steps alone, each of which costs about two (2D) or three (3D)
-H steps. The warm start (``t0``) may lie right of the root, where a step can land far left, so
-that path clips every step to [lo, hi].
+costs about three H steps and saves about one.) The warm start (``t0``) may lie right of the
+root, where a step can land far left, so that path clips every step to [lo, hi].
+
+The slow case is a flat ellipse (ellipsoid) and a point over its flat face next to the rim:
+there lo comes from the small axis alone and t* lies up to ~10^4 times above it; while the
+small axis's term (r p / t)² dominates F, a Newton step of H takes t to about 1.5 t (of the
+per-axis transform, about 3 t), so the iteration converges linearly until it nears t*.
 
 A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop); the default
-counts were chosen from the worst case measured by ``experiments.bench_projection`` on the hard
-sets (eccentricity to 1e-3, points 1e3–1e12 radii away, on axes, near the boundary).
+counts (:data:`_STEPS`) are the worst case measured by ``experiments.bench_projection`` plus
+one step: the rounding floor for every ratio of smallest to largest radius down to 1e-3 (the
+hard sets: points 1e3–1e12 radii away, on axes, near the boundary, over the flat face by the
+rim). Flatter shapes need more steps: what is returned is still inside (on the boundary), but
+may be short of the closest point; bench_projection lists the error at ratios 1e-4 and 1e-6.
 
 Gradients: ``(c, t*)`` has a ``custom_jvp`` from the implicit function theorem,
 ``dt = −(∂F/∂p·dp + ∂F/∂r·dr) / ∂F/∂t`` and the chain rule for c (arranged so that nothing
@@ -72,14 +77,16 @@ __all__ = [
     "default_steps",
 ]
 
-# Fixed Newton step counts from lo, by (dimension, dtype), in the schedule of _FIRST: the smallest
-# count that reaches the rounding floor on 1.25·10^6 hard-set points (2D 7 / 8, 3D 8 / 10 in
-# float32 / float64; measured by experiments.bench_projection, whose table lists the error at
-# every count), plus one step of margin. In-process A/B against the earlier 6 / 8 and 9 / 10
-# max-of-transforms steps, ns per rotation, best of 7 in each of 3 alternating rounds (10^6
-# float32, 10^5 float64 rotations): SwingTwist qvec clamp 13.8-14.9 -> 13.1-16.8 (float32),
-# 24.5-26.7 -> 20.2-20.9 (float64); Ellipsoid 27.5-29.6 -> 16.4-18.5 and 47.5-90.8 -> 18.2-19.1.
-_STEPS = {(2, "float32"): 8, (2, "float64"): 9, (3, "float32"): 9, (3, "float64"): 11}
+# Fixed Newton step counts from lo, by (dimension, dtype), in the schedule of _FIRST: one step more
+# than the smallest count that reaches the rounding floor on experiments.bench_projection's sets
+# (2D 11 / 13, 3D 12 / 14 in float32 / float64, on 2.25·10^6 points with radius ratios to 1e-3).
+# The counts before the flat set (experiments.problems.flat_set) joined those sets, 8 / 9 and
+# 9 / 11, had left points over the flat face by the rim at errors to 2e-4 · max r. What the
+# added steps cost, in-process A/B (this 2 GHz EPYC, 10^6 float32 / 2·10^5 float64 rotations,
+# best of 7 in 4 alternating rounds): SwingTwist qvec clamp 50.8 -> 53.0 ns (float32), 80.7 ->
+# 95.2 (float64); Ellipsoid 46.9 -> 54.7 and 84.8 -> 98.3. All max-of-transforms steps in 2D
+# (8 / 10 to the same floor) cost more: 60.0 and 109.3.
+_STEPS = {(2, "float32"): 12, (2, "float64"): 14, (3, "float32"): 13, (3, "float64"): 15}
 
 
 def default_steps(dim: int, dtype) -> int:
@@ -190,13 +197,16 @@ def _h_step(t: Array, pa: list[Array], r: list[Array]) -> Array:
 
 
 # How many of the fixed steps, by dimension, are max-of-transforms steps (:func:`_step`); the
-# rest are H steps (:func:`_h_step`). From experiments.bench_projection's hard sets (1.25·10^6
-# points, float32 / float64): in 2D two max-of-transforms steps and then H steps reach the
-# rounding floor in 2 + 5 / 2 + 6 steps (one first step: 1 + 6 / 1 + 8), against 6 / 7
-# max-of-transforms steps or 9 / 11 H steps alone. Two, not one: XLA removes a loop of one
+# rest are H steps (:func:`_h_step`). On experiments.bench_projection's hard sets before the flat
+# set joined them (1.25·10^6 points, float32 / float64), two max-of-transforms steps and then H
+# steps reached the rounding floor in 2 + 5 / 2 + 6 steps (one first step: 1 + 6 / 1 + 8),
+# against 6 / 7 max-of-transforms steps or 9 / 11 H steps alone; with the flat set (radius
+# ratios to 1e-4) two, three, four or five first steps need 12, 11, 9 or 8 in all in float32,
+# each max-of-transforms step costing about two H steps. Two, not one: XLA removes a loop of one
 # trip, and that step, fused with the strided reads of an EllipticCylinder's quaternion
 # vector, ran at ~9 ns per rotation (its clamp 55-59 -> 69-75 ns at 10^6 float32). In 3D the
-# max-of-transforms step (7 subsets) costs about three H steps and saves one: all are H steps.
+# max-of-transforms step (7 subsets) costs about three H steps and saves about one (flat set:
+# 14 / 17 of them against 15 / 18 H steps): all are H steps.
 _FIRST = {2: 2, 3: 0}
 
 

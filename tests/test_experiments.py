@@ -32,6 +32,12 @@ def test_bench_projection_quick():
         assert r["max_F_of_c"] <= 10 * np.finfo(r["dtype"]).eps
         assert r["max_residual_rad"] <= (1e-4 if r["dtype"] == "float32" else 1e-10)
         assert r["ns_fwd"] > 0 and r["optx_ns_fwd"] > 0
+        # flatter shapes: errors at the default count and four more steps; the iteration is
+        # monotone, so more steps are never worse (to rounding)
+        assert set(r["flatter_err_by_steps"]) == {"0.0001", "1e-06"}
+        for e in r["flatter_err_by_steps"].values():
+            errs = list(e.values())
+            assert len(errs) == 5 and np.all(np.isfinite(errs)) and errs[-1] <= max(errs[0], 2 * tol)
     with open(os.path.join(RESULTS, "bench_projection_quick.json")) as f:
         assert json.load(f)["quick"] is True
 

@@ -620,7 +620,7 @@ def test_tangent_in_pieces_matches_the_whole_batch(monkeypatch):
         assert (5 in n_grad) == in_pieces and 5 not in n_value, (kind, qb, pb, n_value, n_grad)
         if in_pieces:
             # SwingTwist's pieces take the value's Newton multipliers: no Newton loop (the scan
-            # of its H steps, default_steps − _FIRST[2] = 7) inside the pieces' scan;
+            # of its H steps, default_steps − _FIRST[2]) inside the pieces' scan;
             # EllipticCylinder's solve their own
             h_steps = jl.default_steps(2, q.dtype) - _FIRST[2]
             inner = [scan_lengths(e.params["jaxpr"]) for e in eqns(grad_jaxpr)

@@ -9,7 +9,7 @@ import pytest
 from helpers import fd_jacobian
 
 import jaxlimits as jl
-from experiments.problems import degenerate_set, hard_set, project_bisection, well_set
+from experiments.problems import degenerate_set, flat_set, hard_set, project_bisection, well_set
 
 ERR = {np.float32: 2e-6, np.float64: 1e-12}  # closest-point error / max(r)
 RESID = {np.float32: 1e-4, np.float64: 1e-10}  # optimality residual, rad
@@ -17,7 +17,10 @@ PROJ = {2: jl.project_ellipse, 3: jl.project_ellipsoid}
 
 
 def _problems(dim, dtype, n=20000):
-    sets = [hard_set(n, dim, seed=dim), well_set(n // 4, dim, seed=dim + 10), degenerate_set(dim, dtype)]
+    # flat_set: the slow case (points over a flat face by the rim), which the default step counts
+    # before it joined these sets left at errors to 2e-4 · max r
+    sets = [hard_set(n, dim, seed=dim), well_set(n // 4, dim, seed=dim + 10), degenerate_set(dim, dtype),
+            flat_set(n, dim, seed=dim + 20)]
     p = np.concatenate([s[0] for s in sets])
     r = np.concatenate([s[1] for s in sets])
     # the problem as the solver sees it: inputs rounded to dtype
