@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import jaxlimits as jl
-from experiments.problems import KINDS, make_limit
+from experiments.problems import KINDS, make_limit, project_bisection
 from jaxlimits._projection import _FIRST
 
 PI = np.pi
@@ -754,3 +754,56 @@ def test_euler_box_takes_no_angle_per_rotation():
                         and any(64 in getattr(v.aval, "shape", ()) for v in e.outvars)]
         assert per_rotation == []
         assert any(e.primitive.name in ("sin", "cos") for e in eqns(jx))  # the limits' own
+
+
+def _over_the_rim(n, radii, seed):
+    """Quaternions whose vector lies over the flat face of a flat ellipsoid next to its rim (the
+    projection's slow case, see experiments.problems.flat_set): the small axis (x) 1–10^4 of
+    its radius (capped inside the unit ball), the others a rim point scaled by 1 ± 1e-6..1e-1."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 2))
+    e = d / np.sqrt(np.sum((d / radii[1:]) ** 2, 1, keepdims=True))
+    e *= 1 + rng.choice([-1, 1], (n, 1)) * 10 ** rng.uniform(-6, -1, (n, 1))
+    room = np.sqrt(np.maximum(0.995 - np.sum(e * e, 1), 0))
+    x = np.minimum(radii[0] * 10 ** rng.uniform(0, 4, n), room) * rng.choice([-1, 1], n)
+    v = np.concatenate([x[:, None], e], 1)
+    return np.concatenate([np.sqrt(1 - np.sum(v * v, 1, keepdims=True)), v], 1)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("small", [2e-3, 1e-6, 1e-9])
+def test_flat_limits(small, dtype):
+    """One angle tiny against the others (radius ratios 1e-3 to 1e-9): values and gradients
+    finite at the rotations and at their clamps, clamps admissible and idempotent, and down to
+    ratio 1e-3 (the projection's contract, see jaxlimits/_projection.py) the closest point,
+    against a float64 bisection."""
+    angles = np.array([small, 1.2, 2.0])
+    radii = np.sin(np.asarray(angles, dtype) / 2).astype(np.float64)
+    q = np.concatenate([random_quats(700, seed=7), _over_the_rim(800, radii, seed=8), singular_quats()])
+    q = np.asarray(q, dtype)
+    swings = [jl.SwingTwist((-0.5, 0.8), (small, 1.5), space=s) for s in ("qvec", "expmap", "mrp")]
+    for kind, lim in zip(["ellipsoid", "swing-qvec", "swing-expmap", "swing-mrp"], [jl.Ellipsoid(angles)] + swings):
+        c, _, _, *g = forward_and_grad(lim, q)
+        assert np.all(np.isfinite(c)) and _finite(g), kind
+        cc, vc, contained, *gc = forward_and_grad(lim, c)
+        tol = _qvec_tol(kind, c, dtype)
+        if radii.min() < 1e-3 * radii.max() and dtype == np.float32:
+            # below the projection's contract its fixed steps may stop short of the root, and the
+            # radial pull onto the boundary then shrinks the large axes by the small one's excess
+            # (measured: clamp(clamp(q)) moves by up to 3.0e-5 rad at ratio 7e-10)
+            tol = np.maximum(tol, 1e-4)
+        assert np.all(vc <= tol), (kind, vc.max(), np.sum(vc > tol))
+        assert bool(contained.all()) and _finite(gc), kind
+        assert np.all(quat_close_up_to_sign(cc, c) <= tol), kind
+    # the Ellipsoid's clamp is the projection of q's canonical vector part
+    if radii.min() >= 1e-3 * radii.max():
+        q64 = np.asarray(q, np.float64)
+        q64 /= np.linalg.norm(q64, axis=1, keepdims=True)
+        ref = project_bisection(q64[:, 1:] * np.where(q64[:, :1] < 0, -1, 1), radii)
+        c = np.asarray(forward_and_grad(jl.Ellipsoid(angles), q)[0], np.float64)
+        got = c[:, 1:] * np.where(c[:, :1] < 0, -1, 1)
+        err = np.abs(got - ref).max(1)
+        at_pi = np.abs(q64[:, 0]) < 1e-6  # q and -q both canonical to rounding: either sign
+        err[at_pi] = np.minimum(err[at_pi], np.abs(got + ref).max(1)[at_pi])
+        err /= radii.max()
+        assert err.max() <= (2e-6 if dtype == np.float32 else 1e-12), err.max()
