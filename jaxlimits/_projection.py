@@ -8,10 +8,11 @@ For a point p outside the ellipse (ellipsoid) with semi-axes r_i, the closest bo
 
 Solver (see ../shared/NUMERICS.md for the measurements behind it): Newton on *concave increasing
 transforms* of F, whose Newton steps from the left never pass the root, so the iteration is
-monotone and cannot reach the pole t = −min r². The iteration starts at the lower bound
-lo = max(0, max_i(r_i|p_i| − r_i²)) <= t*, so every step is taken from the left and stays left of
-the root, and nothing but t changes from step to step (each step is floored at 0, which only
-acts on points inside, see below). Two kinds of step:
+monotone and cannot reach the pole t = −min r². The iteration starts at a lower bound
+lo <= t* (:func:`_lower`: max(0, max_i(r_i|p_i| − r_i²)), in 2D also a bound from each pair of
+axes), so every step is taken from the left and stays left of the root, and nothing but t
+changes from step to step (each step is floored at 0, which only acts on points inside, see
+below). Two kinds of step:
 
 - the *max-of-transforms* step takes the largest of the safe steps of the transforms, one per
   non-empty subset I of the axes,
@@ -31,16 +32,19 @@ costs about three H steps and saves about one.) The warm start (``t0``) may lie 
 root, where a step can land far left, so that path clips every step to [lo, hi].
 
 The slow case is a flat ellipse (ellipsoid) and a point over its flat face next to the rim:
-there lo comes from the small axis alone and t* lies up to ~10^4 times above it; while the
-small axis's term (r p / t)² dominates F, a Newton step of H takes t to about 1.5 t (of the
-per-axis transform, about 3 t), so the iteration converges linearly until it nears t*.
+there the axis bounds leave t* up to ~10^4 (radius ratio 1e-3) to ~10^7 (1e-9) times above
+lo; while the small axis's term (r p / t)² dominates F, a Newton step of H takes t to about
+1.5 t (of the per-axis transform, about 3 t), so the iteration converges linearly until it
+nears t*. In 2D the pair bound starts it within a small factor of t*; in 3D, where the rim
+point spreads over two axes, the steps have to cover the distance.
 
 A fixed number of steps per dtype keeps vmap lanes in lock step (no while loop); the default
 counts (:data:`_STEPS`) are the worst case measured by ``experiments.bench_projection`` plus
 one step: the rounding floor for every ratio of smallest to largest radius down to 1e-3 (the
 hard sets: points 1e3–1e12 radii away, on axes, near the boundary, over the flat face by the
-rim). Flatter shapes need more steps: what is returned is still inside (on the boundary), but
-may be short of the closest point; bench_projection lists the error at ratios 1e-4 and 1e-6.
+rim), in 2D also at 1e-4 and 1e-6. Flatter ellipsoids need more steps: what is returned is
+still inside (on the boundary), but may be short of the closest point; bench_projection lists
+the error at ratios 1e-4 and 1e-6.
 
 Gradients: ``(c, t*)`` has a ``custom_jvp`` from the implicit function theorem,
 ``dt = −(∂F/∂p·dp + ∂F/∂r·dr) / ∂F/∂t`` and the chain rule for c (arranged so that nothing
@@ -79,14 +83,14 @@ __all__ = [
 
 # Fixed Newton step counts from lo, by (dimension, dtype), in the schedule of _FIRST: one step more
 # than the smallest count that reaches the rounding floor on experiments.bench_projection's sets
-# (2D 11 / 13, 3D 12 / 14 in float32 / float64, on 2.25·10^6 points with radius ratios to 1e-3).
-# The counts before the flat set (experiments.problems.flat_set) joined those sets, 8 / 9 and
-# 9 / 11, had left points over the flat face by the rim at errors to 2e-4 · max r. What the
-# added steps cost, in-process A/B (this 2 GHz EPYC, 10^6 float32 / 2·10^5 float64 rotations,
-# best of 7 in 4 alternating rounds): SwingTwist qvec clamp 50.8 -> 53.0 ns (float32), 80.7 ->
-# 95.2 (float64); Ellipsoid 46.9 -> 54.7 and 84.8 -> 98.3. All max-of-transforms steps in 2D
-# (8 / 10 to the same floor) cost more: 60.0 and 109.3.
-_STEPS = {(2, "float32"): 12, (2, "float64"): 14, (3, "float32"): 13, (3, "float64"): 15}
+# (2D 4 / 5 from the pair bound, 3D 12 / 14, in float32 / float64, on 2.25·10^6 points with
+# radius ratios to 1e-3; 2D the same with 50000 flat points at ratios to 1e-9). The counts before
+# the flat set (experiments.problems.flat_set) joined those sets, 8 / 9 and 9 / 11, had left
+# points over the flat face by the rim at errors to 2e-4 · max r; 2D from the axis bounds alone
+# needed 11 / 13. In-process A/B of 2D 12 / 14 from the axis bounds against 5 / 6 from the pair
+# bound (alternating fresh processes, 10^6 float32 / 2·10^5 float64 rotations, SwingTwist qvec
+# clamp): 33.3–35.2 -> 19.2–34.6 ns (float32, 4 rounds), 51.2–63.5 -> 34.2–59.0 (float64, 3).
+_STEPS = {(2, "float32"): 5, (2, "float64"): 6, (3, "float32"): 13, (3, "float64"): 15}
 
 
 def default_steps(dim: int, dtype) -> int:
@@ -101,9 +105,57 @@ def _subsets(n: int) -> list[tuple[int, ...]]:
     return [s for k in range(1, n + 1) for s in itertools.combinations(range(n), k)]
 
 
-def _lower(pa: list[Array], r: list[Array]) -> Array:
-    """lo = max(0, max_i(r_i|p_i| − r_i²)) <= t* (each term of F is <= 1 at the root)."""
-    return jnp.maximum(functools.reduce(jnp.maximum, [ri * pi - ri * ri for ri, pi in zip(r, pa)]), 0)
+def _cbrt_above(x: Array) -> Array:
+    """An upper bound of x^(1/3) for x >= 0, within ~0.1% (to rounding): one Newton step,
+    (2 y + x / y²) / 3 >= x^(1/3) by the AM-GM inequality, from the exponent-halving estimate
+    y = bits⁻¹(bits(x) / 3 + (2/3)·bias·2^mantissa). XLA's CPU ``cbrt`` took ~12 ns per
+    float32 element; this is integer and multiply-add work and one divide."""
+    info = jnp.finfo(x.dtype)
+    itype = jnp.int32 if x.dtype == jnp.float32 else jnp.int64
+    mant = info.nmant
+    bias = 2 ** (info.nexp - 1) - 1
+    bits = jax.lax.bitcast_convert_type(jnp.maximum(x, info.tiny), itype)
+    y = jax.lax.bitcast_convert_type(bits // 3 + itype(round(2 * bias * 2**mant / 3)), x.dtype)
+    return (2 * y + x / (y * y)) / 3
+
+
+def _lower(pa: list[Array], r: list[Array], pairs: bool = True) -> Array:
+    """lo = max(0, max_i(r_i|p_i| − r_i²), in 2D (``pairs``) the pair bounds) <= t*.
+
+    Axis bounds: each term A_i of F is <= 1 at the root. Pair bounds (i ≠ j, a_i = r_i|p_i|):
+    1 − A_j is concave, so below its tangent at t_j = a_j − r_j², where A_j = 1:
+    1 − A_j(t) <= 2 (t − t_j) / a_j, hence F(t) >= A_i(t) − 2 (t − t_j) / a_j. With
+    u = r_i² + t that is >= 0 wherever u² (u − c) <= K = a_i² a_j / 2, c = r_i² + t_j, which
+    holds at u = sqrt(K / (k + max(−c, 0))) for any k >= K^(1/3) (then u <= k, and
+    u² (u − c) <= K (u + max(−c, 0)) / (k + max(−c, 0)) <= K): so t* >= u − r_i². With k
+    close to K^(1/3) (:func:`_cbrt_above`) this u is within a small factor of the root of
+    u² (u − c) = K whatever the sign of c.
+    In the slow case (a flat ellipse, a point over its flat face by the rim, see the module
+    docstring) the axis bounds leave t* up to ~10^4 (at radius ratio 1e-9, ~10^7) times lo,
+    the pair bound a small factor. In 3D, where the rim point spreads over two axes, the pair
+    bounds saved no step (float64 replay, 10^5 flat and hard points), so they are 2D only.
+    """
+    lo = functools.reduce(jnp.maximum, [ri * pi - ri * ri for ri, pi in zip(r, pa)])
+    if pairs and len(pa) == 2:
+        # a_i clipped to 2^(max exponent / 3 − 2), where K cannot overflow: a smaller a_i or
+        # a_j only lowers the bound (A_i, A_j smaller), and at such distances the axis bound is
+        # close anyway. (Scaled by the largest of a_i, r_i² instead, XLA stored that scale as an
+        # array: 36.0 MB of temporaries at 10^6 float32 SwingTwist rotations against 32.0, over
+        # glibc's mmap threshold.)
+        top = 2.0 ** (jnp.finfo(lo.dtype).maxexp // 3 - 2)
+        a = [jnp.minimum(ri * pi, top) for ri, pi in zip(r, pa)]
+        # K^(1/3) from the a_i^(1/3) and u = a_i sqrt(a_j / (2 (m + k))), without K itself,
+        # which underflows (XLA's CPU backend flushes subnormals to 0) where the bound matters
+        # most: a flat ellipse's small axis (a float32 SwingTwist with a 1e-9 rad swing angle
+        # had a_i² a_j ~ 1e-38)
+        x = [_cbrt_above(ai) for ai in a]
+        half = 0.5 ** (1 / 3)
+        for i, j in ((0, 1), (1, 0)):
+            m = jnp.maximum(r[j] * r[j] - a[j] - r[i] * r[i], 0)
+            den = m + x[i] * x[i] * (x[j] * half)  # 0 only where k flushed to 0: no bound
+            u = a[i] * jnp.sqrt(a[j] / (2 * jnp.where(den > 0, den, 1)))
+            lo = jnp.maximum(lo, jnp.where(den > 0, u, 0) - r[i] * r[i])
+    return jnp.maximum(lo, 0)
 
 
 def _inside(p: list[Array], r: list[Array]) -> Array:
@@ -497,7 +549,7 @@ def project_optimistix(point: ArrayLike, radii: ArrayLike, *, rtol=None, atol=No
     atol = 4 * eps if atol is None else atol
     outside = jnp.sum((point / radii) ** 2) > 1
     ps = jnp.where(outside, point, 2 * radii)
-    lo = _lower([jnp.abs(x) for x in ps], [x for x in radii])
+    lo = _lower([jnp.abs(x) for x in ps], [x for x in radii], pairs=False)  # the plain start: a cross-check
 
     def fn(t, args):
         p_, r_ = args

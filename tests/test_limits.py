@@ -787,11 +787,6 @@ def test_flat_limits(small, dtype):
         assert np.all(np.isfinite(c)) and _finite(g), kind
         cc, vc, contained, *gc = forward_and_grad(lim, c)
         tol = _qvec_tol(kind, c, dtype)
-        if radii.min() < 1e-3 * radii.max() and dtype == np.float32:
-            # below the projection's contract its fixed steps may stop short of the root, and the
-            # radial pull onto the boundary then shrinks the large axes by the small one's excess
-            # (measured: clamp(clamp(q)) moves by up to 3.0e-5 rad at ratio 7e-10)
-            tol = np.maximum(tol, 1e-4)
         assert np.all(vc <= tol), (kind, vc.max(), np.sum(vc > tol))
         assert bool(contained.all()) and _finite(gc), kind
         assert np.all(quat_close_up_to_sign(cc, c) <= tol), kind
