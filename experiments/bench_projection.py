@@ -27,13 +27,16 @@ from experiments.timing import best_time, progress  # noqa: E402
 FLATTER = (1e-4, 1e-6)
 
 
-def _err(dim, dtype, p, r, ns):
-    """Max closest-point error / max r of the fixed-step projection against bisection (p, r
-    already rounded to dtype)."""
+def _err_by_steps(dim, dtype, p, r, ref, steps):
+    """``{n_steps: max closest-point error / max r}`` of the fixed-step projection against the
+    reference ``ref`` (p, r already rounded to dtype, float64)."""
     proj = jl.project_ellipse if dim == 2 else jl.project_ellipsoid
-    c = np.asarray(jax.jit(lambda a, b: proj(a, b, n_steps=ns))(jnp.asarray(p, dtype), jnp.asarray(r, dtype)),
-                   np.float64)
-    return float((np.abs(c - project_bisection(p, r)).max(-1) / r.max(-1)).max())
+    pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
+    out = {}
+    for ns in steps:
+        c = np.asarray(jax.jit(lambda a, b: proj(a, b, n_steps=ns))(pj, rj), np.float64)
+        out[ns] = float((np.abs(c - ref).max(-1) / r.max(-1)).max())
+    return out
 
 
 def flatter(dim, dtype, n, seed=0):
@@ -43,7 +46,7 @@ def flatter(dim, dtype, n, seed=0):
     for k, ratio in enumerate(FLATTER):
         p, r = (x.astype(dtype).astype(np.float64) for x in flat_set(n, dim, seed + 10 + k, ratio))
         progress(f"flatter dim={dim} {np.dtype(dtype).name} ratio={ratio:g} n={n}")
-        out[f"{ratio:g}"] = {ns: _err(dim, dtype, p, r, ns) for ns in range(default, default + 5)}
+        out[f"{ratio:g}"] = _err_by_steps(dim, dtype, p, r, project_bisection(p, r), range(default, default + 5))
     return out
 
 
@@ -56,12 +59,8 @@ def accuracy(dim, dtype, n, seed=0, quick=False):
     progress(f"bisection reference dim={dim} {np.dtype(dtype).name} n={len(p)}")
     ref = project_bisection(p, r)
     pj, rj = jnp.asarray(p, dtype), jnp.asarray(r, dtype)
-    per_steps = {}
     default = jl.default_steps(dim, dtype)
-    for ns in ([default - 1, default] if quick else range(3, default + 3)):
-        c = np.asarray(jax.jit(lambda a, b: (jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(
-            a, b, n_steps=ns))(pj, rj), np.float64)
-        per_steps[ns] = float((np.abs(c - ref).max(-1) / r.max(-1)).max())
+    per_steps = _err_by_steps(dim, dtype, p, r, ref, [default - 1, default] if quick else range(3, default + 3))
     c = np.asarray((jl.project_ellipse if dim == 2 else jl.project_ellipsoid)(pj, rj), np.float64)
     err = np.abs(c - ref).max(-1) / r.max(-1)
     s = np.sum((c / r) ** 2, -1)
