@@ -6,7 +6,9 @@ limits of batch ``(J,)`` clamp q ``(frames, J, 4)``), its configuration (axis, s
 sequence) is static. The uniform interface:
 
 - ``clamp(q) -> q'``: ``(..., 4)`` in and out, canonical (w >= 0). Non-unit input is normalized
-  first; a zero or non-finite quaternion gives NaN (no error, no hang). The result is the
+  first; a zero or non-finite quaternion gives NaN (no error, no hang), and so does one with
+  max|q_i| outside [3.1e-16, 2.3e18] in float32 ([1.0e-146, 1.7e153] in float64), see
+  :func:`_in_range` (``quat_normalize`` first takes any finite scale). The result is the
   admissible rotation closest to q *in the limit's parameter space*; admissible rotations come
   back unchanged (up to sign).
 - ``violation(q) -> (...)``: rotation angle (radians) between q and ``clamp(q)``; 0 inside.
@@ -65,6 +67,7 @@ from ._quaternion import (
     _mul_sparse,
     _quat,
     _rsqrt,
+    _safe_sqrt,
     _shared,
     _sign_where,
     _stacked,
@@ -106,12 +109,18 @@ def _concrete(x) -> np.ndarray | None:
 
 
 def _check_range(name: str, value, lo: float, hi: float, *, open_lo: bool = False) -> None:
+    """ValueError unless ``lo <= value <= hi`` (``lo < value`` with ``open_lo``), the bounds
+    taken with a rounding margin of ``value``'s dtype: float32 π is 3.1415927 > π, and a limit
+    of ±π (or π/2) written in float32, as JAX does by default, must pass."""
     v = _concrete(value)
     if v is None:
         return
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{name} must be finite, got {value!r}")
-    bad = (v <= lo if open_lo else v < lo) | (v > hi)
+    dtype = getattr(value, "dtype", np.float64)
+    eps = float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
+    lo_, hi_ = lo - 2 * eps * abs(lo), hi + 2 * eps * abs(hi)
+    bad = (v <= lo if open_lo else v < lo_) | (v > hi_)
     if np.any(bad):
         lb = "(" if open_lo else "["
         raise ValueError(f"{name} must lie in {lb}{lo:.6g}, {hi:.6g}] radians, got {value!r}")
@@ -220,6 +229,25 @@ def _prepare(q: ArrayLike) -> Array:
     return _canonical_unit(_quat(q))
 
 
+def _in_range(c: list) -> Array:
+    """Where the clamps normalize q (components ``c``) exactly: ``m = max|c_i|`` at least
+    sqrt(smallest normal / eps) (below it the squares of q's smaller components flush to zero
+    and the normalized q is not unit: float32 clamps were off by 5e-6 at |q| = 2^-55 and by up
+    to 0.5 at 2^-62) and at most sqrt(largest finite / 16) / 2 (headroom for |q|² and the Hinge
+    and EulerBox tangents' sums of squares, which overflowed to NaN gradients from |q| ~ 1e19).
+    float32: 3.1e-16 <= m <= 2.3e18; float64: 1.0e-146 <= m <= 1.7e153. Outside, the clamp is
+    NaN, as for a zero q. Decided on m, which is exact, not on |q|², which XLA rounds
+    differently in the fusions that read it: near a threshold on |q|² some output components
+    saw the row valid and others not (NaN in three components of the normalized q, a clamp of
+    4e18). q is not rescaled instead (twice the float32 qvec clamp's time, see
+    ``_range_scale``); this test costs no measurable time (10^6 float32 rotations, 4
+    alternating rounds, clamp ns per rotation, n2 > 0 & finite -> this: SwingTwist qvec
+    23.2–37.0 -> 21.8–26.5, mrp 23.7–37.6 -> 23.8–27.7, Hinge 5.1–8.2 -> 4.6–7.2)."""
+    f = jnp.finfo(c[0].dtype)
+    m = functools.reduce(jnp.maximum, [jnp.abs(ci) for ci in c])
+    return (m >= math.sqrt(float(f.smallest_normal) / float(f.eps))) & (m <= math.sqrt(float(f.max) / 16) / 2)
+
+
 @jax.custom_jvp
 def _canonical_unit(q: Array) -> Array:
     """``quat_canonical(quat_normalize(q))`` (NaN for a zero or non-finite q), with its tangent
@@ -232,7 +260,7 @@ def _canonical_unit(q: Array) -> Array:
     """
     c = [q[..., i] for i in range(4)]
     n2 = sum(ci * ci for ci in c)
-    ok = (n2 > 0) & jnp.isfinite(n2)
+    ok = _in_range(c)
     k = jnp.where(ok, _shared(_rsqrt(jnp.where(ok, n2, 1))), jnp.nan)
     ks = k * _lead_sign(q)
     # |w|·k rather than w·ks: w >= 0 exactly, whatever rounding XLA gives each copy of w
@@ -249,7 +277,7 @@ def _canonical_unit_jvp(primals, tangents):
     # the primal's sum of squares, in the same order and per component (as _sum_last(q * q),
     # XLA stored the (..., 4) squares as an array: 6.8 ms of a 97 ms SwingTwist VJP at 10^6)
     n2 = sum(q[..., i] * q[..., i] for i in range(4))
-    ok = (n2 > 0) & jnp.isfinite(n2)
+    ok = _in_range([q[..., i] for i in range(4)])
     k = _shared(_rsqrt(jnp.where(ok, n2, 1)))
     k = jnp.where(_lead_sign(q) < 0, -k, k)
     c = [jnp.where(ok, out[..., i], 0) for i in range(4)]
@@ -1016,7 +1044,10 @@ class EllipticCylinder(JointLimit):
         room = 1 - vt * vt
         u2 = _sum_last(u * u)
         big = u2 > room
-        u = jnp.where(big[..., None], u * jnp.sqrt(room / jnp.where(big, u2, 1))[..., None], u)
+        # double where, and the root's gradient 0 at 0: at a twist limit of ±π (vt = ±1) room is
+        # 0, and sqrt's infinite slope there, times the where's zero, was a NaN gradient
+        shrink = _safe_sqrt(jnp.where(big, room / jnp.where(big, u2, 1), 1))
+        u = jnp.where(big[..., None], u * shrink[..., None], u)
         comp = [None, None, None]
         comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
         return qvec_to_quat(jnp.stack(comp, -1))

@@ -33,6 +33,8 @@ from ._quaternion import (
     _jit_when_eager,
     _mul_sparse,
     _quat,
+    _range_scale,
+    _rsqrt,
     _safe_atan2,
     _safe_norm,
     _safe_sqrt,
@@ -181,8 +183,25 @@ def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
     :func:`quat_to_expmap` holds up to the sign of q.
     """
     r = _vec(r, "r")
-    w, s = _expmap_ws(_sum_last(r * r))
-    return jnp.concatenate([w[..., None], s[..., None] * r], axis=-1)
+    t2 = _sum_last(r * r)
+    # Beyond θ ~ 4π/eps (1.5e8 in float32) the angle is not resolved to 4π, and above ~1.8e19
+    # θ² overflows (NaN from cos(inf)): there θ is taken modulo 4π (the period of q) from the
+    # norm of r scaled by a power of two, and the direction from that scaled r (no overflow
+    # for any finite r; a θ that itself overflows counts as 0). Decided on max|r_i| (exact, so
+    # every fusion reading the row takes the same branch; θ <= sqrt(3)·max|r_i|). Double
+    # where: the plain path sees θ² = 1 there.
+    m = jnp.maximum(jnp.maximum(jnp.abs(r[..., 0]), jnp.abs(r[..., 1])), jnp.abs(r[..., 2]))
+    far = ~(m <= 2 * math.pi / _eps(r.dtype))
+    w, s = _expmap_ws(jnp.where(far, 1, t2))
+    sc = _range_scale(t2)
+    rs = r * sc[..., None]
+    ns2 = jnp.where(far, _sum_last(rs * rs), 1)
+    inv = _rsqrt(ns2)
+    theta = jnp.sqrt(ns2) / sc
+    half = jnp.where(far & jnp.isfinite(theta), jnp.fmod(jnp.where(far, theta, 0), 4 * math.pi), 0) / 2
+    w = jnp.where(far, jnp.cos(half), w)
+    v = jnp.where(far[..., None], (jnp.sin(half) * inv)[..., None] * rs, s[..., None] * r)
+    return jnp.concatenate([w[..., None], v], axis=-1)
 
 
 @jax.custom_jvp
@@ -253,10 +272,22 @@ def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
 
 @_jit_when_eager()
 def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
-    """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere."""
+    """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere.
+
+    For |p| > 1 it is evaluated as ``-mrp_to_quat(-p / |p|²)`` (the shadow MRP of the same
+    rotation, inside the unit ball; the same quaternion), with ``p / |p|²`` from p scaled by a
+    power of two: |p|² overflowed above ~1.8e19 in float32 (NaN from inf / inf)."""
     p = _vec(p, "p")
     p2 = _sum_last(p * p, keepdims=True)
-    return jnp.concatenate([1 - p2, 2 * p], axis=-1) / (1 + p2)
+    out = p2 > 1
+    sc = _range_scale(p2)
+    ps = p * sc
+    ps2 = jnp.where(out, _sum_last(ps * ps, keepdims=True), 1)
+    shadow = -(ps * sc) / ps2  # -p / |p|², |shadow| < 1
+    u = jnp.where(out, shadow, p)
+    u2 = jnp.where(out, _sum_last(u * u, keepdims=True), p2)
+    q = jnp.concatenate([1 - u2, 2 * u], axis=-1) / (1 + u2)
+    return jnp.where(out, -q, q)
 
 
 # ----------------------------------------------------------------------------- Euler angles

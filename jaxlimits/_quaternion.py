@@ -73,6 +73,29 @@ def _rsqrt(x: Array) -> Array:
     return jnp.sqrt(x) / x
 
 
+def _range_scale(n2: Array) -> Array:
+    """A power of two s that brings a sum of squares ``n2 = Σ c_i²`` of finite c back into the
+    normal range: ``Σ (s c_i)²`` is a normal number for every finite c with a normal component.
+
+    s = 2^-K where n2 is above the largest finite number / 256 (or inf, or NaN), 2^K where it is
+    below the smallest normal, else 1 (K = 0.6 · the dtype's largest exponent: 76 in float32,
+    614 in float64), so rows whose n2 is in range keep their bits. Normalizing ``s · c`` gives
+    the same unit vector as ``c`` (scaling by a power of two is exact) and a finite one where n2
+    over- or underflows (float32 |c| above ~1.8e19 or below ~1e-19).
+
+    Used by :func:`quat_normalize` and the vector-to-quaternion maps, not inside the limits'
+    clamps: there the extra compares, selects and products, re-evaluated in every fusion that
+    reads the normalized q, took the float32 SwingTwist qvec clamp at 10^6 rotations from
+    20–26 to 42–45 ns (4 alternating rounds); the exponent bits of max|c_i| instead made the
+    Hinge clamp + VJP 5.8 -> 155–178 ns (XLA's fused kernel ran about 30 times slower).
+    """
+    f = jnp.finfo(n2.dtype)
+    k = int(0.6 * f.maxexp)
+    big = ~(n2 <= f.max * 2.0**-8)  # 2^8 of headroom for the caller's further sums
+    return jnp.where(big, jnp.asarray(2.0**-k, n2.dtype),
+                     jnp.where(n2 < f.smallest_normal, jnp.asarray(2.0**k, n2.dtype), jnp.asarray(1, n2.dtype)))
+
+
 def _shared(x: Array) -> Array:
     """Identity (an exact no-op ``reduce_precision``, also for inf and NaN) through which an
     expensive value (a divide) can be used several times inside one XLA fusion.
@@ -287,8 +310,12 @@ def quat_conj(q: ArrayLike) -> Float[Array, "*batch 4"]:
 
 @_jit_when_eager()
 def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
-    """``q / |q|``. A zero or non-finite quaternion gives NaN (never raises)."""
+    """``q / |q|``. A zero or non-finite quaternion gives NaN (never raises); so does one whose
+    components are all subnormal (XLA's CPU backend flushes them to zero). Any other finite q,
+    however large or small its norm, gives a unit quaternion (q is scaled by a power of two
+    first, :func:`_range_scale`)."""
     q = _quat(q)
+    q = q * _range_scale(_sum_last(q * q, keepdims=True))
     n2 = _sum_last(q * q, keepdims=True)
     ok = (n2 > 0) & jnp.isfinite(n2)
     safe = jnp.where(ok, q, jnp.array([1, 0, 0, 0], q.dtype))

@@ -419,6 +419,76 @@ def test_bad_input_errors():
         jax.jit(lambda x: lim.clamp(x))(jnp.zeros(3))
 
 
+def test_full_ranges_in_float32():
+    """With JAX's default float32, π rounds up (3.1415927 > π): limits of ±π (and ±π/2 for the
+    middle Euler angle), as arrays or from degrees, must validate (they raised a ValueError)
+    and contain every rotation (Hinge: every twist); a value just past the margin still raises."""
+    with jax.enable_x64(False):
+        pi = np.float32(np.pi)
+        q = jnp.asarray(random_quats(500, seed=8), jnp.float32)
+        full = [jl.EulerBox.from_degrees([-180, -90, -180], [180, 90, 180], "XYZ"),
+                jl.EulerBox(jnp.array([-pi, 0, -pi]), jnp.array([pi, pi, pi]), "ZXZ"),
+                jl.SwingTwist((-pi, pi), (pi, pi)),
+                jl.SwingTwist.from_degrees((-180, 180), (180, 180), space="expmap"),
+                jl.SwingTwist.from_degrees((-180, 180), (180, 180), space="mrp", order="twist_swing"),
+                jl.EllipticCylinder((-pi, pi), (pi, pi)), jl.Ellipsoid((pi, pi, pi))]
+        for lim in full:
+            assert all(a.dtype == jnp.float32 for a in jax.tree_util.tree_leaves(lim))
+            assert bool(lim.contains(q).all()), lim
+            g = jax.grad(lambda m, x: jnp.sum(m.violation(x)) + jnp.sum(m.clamp(x)), argnums=(0, 1))(lim, q)
+            assert all(bool(jnp.isfinite(a).all()) for a in jax.tree_util.tree_leaves(g)), lim
+        for hinge in (jl.Hinge(-pi, pi), jl.Hinge.from_degrees(-180, 180, "z")):
+            twist = jl.swing_twist(q, hinge.axis)[1]
+            assert np.all(quat_close_up_to_sign(np.asarray(hinge.clamp(q)), np.asarray(twist)) <= 1e-6)
+        with pytest.raises(ValueError, match=r"upper must lie in \[-3.14159, 3.14159\]"):
+            jl.Hinge(0.0, np.float32(3.1416))
+        with pytest.raises(ValueError, match="swing must lie in"):
+            jl.SwingTwist((-1, 1), (1.0, np.float32(3.1416)))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_limits_at_pi_on_the_singular_set(dtype):
+    """Limits at exactly ±π (twist) and π (swing radii) on the singular rotations: finite values
+    and gradients. (EllipticCylinder with twist ±π had NaN gradients at 180° about its axis: the
+    unit-ball shrink took sqrt(0) there.)"""
+    q = np.concatenate([singular_quats(), random_quats(200, seed=9)]).astype(dtype)
+    limits = [jl.EllipticCylinder((-PI, PI), sw, twist_axis=ax) for sw in ((PI, 1e-6), (1.0, 1.0), (PI, PI))
+              for ax in ("x", "z")]
+    limits += [jl.SwingTwist((-PI, PI), (PI, PI), space=sp) for sp in ("qvec", "expmap", "mrp")]
+    limits += [jl.Ellipsoid((PI, PI, PI)), jl.Ellipsoid((PI, 1e-6, PI)), jl.Hinge(-PI, PI, "y"),
+               jl.EulerBox([-PI, -PI / 2, -PI], [PI, PI / 2, PI], "zyx")]
+    for lim in limits:
+        c, v, _, *g = forward_and_grad(lim, q)
+        assert np.all(np.isfinite(c)) and np.all(np.isfinite(v)), lim
+        assert _finite(g), lim
+
+
+# Powers of two within the scales the README states for non-unit q (float32 |q| in about
+# 1e-9..1e9, float64 1e-75..1e75), where every product of the normalization stays normal.
+_SCALES = {np.float32: [-30, -10, 10, 30], np.float64: [-249, -100, 100, 249]}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_scale_invariance(kind):
+    """``clamp(2^k q) == clamp(q)`` and ``violation`` bit for bit (the normalization's sqrt and
+    divide are exact under a power of two), and the gradient w.r.t. q is ``2^-k`` times q's (the
+    one w.r.t. the limit the same), to rounding, over the scales of ``_SCALES``."""
+    lim = make_limit(kind, np.random.default_rng(5))
+    base = np.concatenate([random_quats(100, seed=6), singular_quats()])
+    base[np.abs(base) < 1e-12] = 0  # SciPy's roundoff (6e-17), squared, would be subnormal at 2^-30
+    for dtype, scales in _SCALES.items():
+        q = base.astype(dtype)
+        c, v, _, g_lim, g_q = forward_and_grad(lim, q)
+        for k in scales:
+            c_k, v_k, _, g_lim_k, g_q_k = forward_and_grad(lim, q * dtype(2.0) ** k)
+            np.testing.assert_array_equal(c_k, c, err_msg=f"{dtype.__name__} 2^{k}")
+            np.testing.assert_array_equal(v_k, v, err_msg=f"{dtype.__name__} 2^{k}")
+            rel = 1e-6 if dtype == np.float32 else 1e-14  # products with 2^-k may be subnormal
+            for a, b in zip(g_lim_k + [g_q_k * dtype(2.0) ** k], g_lim + [g_q]):
+                np.testing.assert_allclose(a, b, rtol=0, atol=rel * max(1.0, np.abs(b).max()),
+                                           err_msg=f"{dtype.__name__} 2^{k}")
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_zero_nonfinite_and_nonunit(kind):
     lim = make_limit(kind, np.random.default_rng(3))
@@ -428,6 +498,18 @@ def test_zero_nonfinite_and_nonunit(kind):
     q = random_quats(50, seed=4)
     # rounding of the normalization moves w by eps; qvec-based limits rebuild w to sqrt(eps)
     assert quat_close_up_to_sign(forward(lim, 3.0 * q)[0], forward(lim, q)[0]).max() <= 1e-12 + 4 * np.sqrt(8 * 2.2e-16)
+    # out of the normalized range (README): whole rows NaN, never a wrong clamp (float32 q at
+    # 2^-60 had been clamped to rotations up to 0.5 off), with zero gradients w.r.t. q; the
+    # rows just inside still clamp as at unit scale
+    for dtype, ks in ((np.float32, (-60, -52, 62, 70)), (np.float64, (-500, -486, 510, 600))):
+        for k in ks:
+            c, v, _, _, g_q = forward_and_grad(lim, (q * 2.0**k).astype(dtype))
+            assert np.all(np.isnan(c)) and np.all(np.isnan(v)), (dtype, k)
+            assert np.all(g_q == 0), (dtype, k)
+        near = [-50, 60] if dtype == np.float32 else [-480, 505]
+        ref = forward(lim, q.astype(dtype))[0]
+        for k in near:
+            np.testing.assert_array_equal(forward(lim, (q * 2.0**k).astype(dtype))[0], ref)
 
 
 def test_batched_limits_and_jit_spellings():

@@ -58,6 +58,49 @@ def test_canonical_and_normalize(quats, dtype):
     assert np.all(np.isnan(bad))
 
 
+def test_normalize_at_extreme_scales(quats, dtype):
+    """Any finite q but zero (and all-subnormal, which XLA flushes) normalizes: bit for bit as at
+    unit scale for powers of two far past where |q|² over- or underflows (they gave NaN)."""
+    q = np.asarray(quats[:2000], dtype)
+    q[np.abs(q) < 1e-12] = 0
+    ref = np.asarray(jl.quat_normalize(q))
+    top = 126 if dtype == np.float32 else 1022
+    for k in (-80, -64, 64, top) if dtype == np.float32 else (-980, -520, 520, top):
+        np.testing.assert_array_equal(np.asarray(jl.quat_normalize(q * dtype(2.0) ** k)), ref)
+    big = np.finfo(dtype).max
+    odd = jnp.asarray([[big, big, 0, -big], [big, 0, 0, 0], [1e-30, 0, 0, -1e-30]], dtype)
+    want = [[3**-0.5, 3**-0.5, 0, -(3**-0.5)], [1, 0, 0, 0], [0.5**0.5, 0, 0, -(0.5**0.5)]]
+    np.testing.assert_allclose(np.asarray(jl.quat_normalize(odd)), want, atol=tol(dtype))
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered", "ignore:invalid value encountered")
+def test_vectors_to_quat_far_out(dtype):
+    """``mrp_to_quat`` and ``expmap_to_quat`` of huge vectors: finite unit quaternions with finite
+    gradients (|p|², |r|² overflowed: NaN), the MRP one against its formula (evaluated in float64
+    where |p|² is finite there: the same quaternion, sign included). (The expmap angle past
+    4π/eps is not resolved to its period, so no reference is meaningful there.)"""
+    rng = np.random.default_rng(3)
+    top = 38 if dtype == np.float32 else 307
+    d = rng.normal(size=(400, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    mag = 10.0 ** rng.uniform(-3, top, (400, 1))
+    v = (d * mag).astype(dtype)
+    big = np.finfo(dtype).max
+    v[:5] = [[big, 0, 0], [0, -big, big], [1e30, 0, 1], [3, 4, 0], [0, 0, 0]]
+    for f in (jl.mrp_to_quat, jl.expmap_to_quat):
+        out = np.asarray(f(jnp.asarray(v)), np.float64)
+        assert np.all(np.isfinite(out)), f
+        assert np.abs(np.linalg.norm(out, axis=1) - 1).max() <= 4 * tol(dtype), f
+        g = jax.jit(jax.vmap(jax.jacrev(f)))(jnp.asarray(v))
+        assert np.all(np.isfinite(np.asarray(g))), f
+    p = v.astype(np.float64)
+    ok = np.isfinite(np.sum(p * p, 1))
+    mrp = np.asarray(jl.mrp_to_quat(jnp.asarray(v)), np.float64)[ok]
+    p2 = np.sum(p * p, 1, keepdims=True)
+    formula = (np.concatenate([1 - p2, 2 * p], 1) / (1 + p2))[ok]
+    assert np.abs(mrp - formula).max() <= 4 * tol(dtype)
+
+
 def test_expmap_axis_angle_mrp_against_scipy(quats, dtype):
     q = jnp.asarray(quats, dtype)
     t = tol(dtype)
