@@ -75,13 +75,16 @@ def _rsqrt(x: Array) -> Array:
 
 def _range_scale(n2: Array) -> Array:
     """A power of two s that brings a sum of squares ``n2 = Σ c_i²`` of finite c back into the
-    normal range: ``Σ (s c_i)²`` is a normal number for every finite c with a normal component.
+    range where it is exact to rounding: ``Σ (s c_i)²`` is at least the smallest normal / eps
+    and finite for every finite c with a normal component.
 
     s = 2^-K where n2 is above the largest finite number / 256 (or inf, or NaN), 2^K where it is
-    below the smallest normal, else 1 (K = 0.6 · the dtype's largest exponent: 76 in float32,
-    614 in float64), so rows whose n2 is in range keep their bits. Normalizing ``s · c`` gives
-    the same unit vector as ``c`` (scaling by a power of two is exact) and a finite one where n2
-    over- or underflows (float32 |c| above ~1.8e19 or below ~1e-19).
+    below the smallest normal / eps (there the squares of the smaller components have flushed
+    to zero: float32 |c| below 3e-16), else 1 (K = 0.6 · the dtype's largest exponent: 76 in
+    float32, 614 in float64), so rows whose n2 is in range keep their bits. Normalizing
+    ``s · c`` gives the same unit vector as ``c`` (scaling by a power of two is exact), to the
+    rounding of unit scale, where n2 over- or underflows (float32 |c| above ~1.8e19 or below
+    ~1e-19) or loses the smaller squares.
 
     Used by :func:`quat_normalize` and the vector-to-quaternion maps, not inside the limits'
     clamps: there the extra compares, selects and products, re-evaluated in every fusion that
@@ -93,7 +96,7 @@ def _range_scale(n2: Array) -> Array:
     k = int(0.6 * f.maxexp)
     big = ~(n2 <= f.max * 2.0**-8)  # 2^8 of headroom for the caller's further sums
     return jnp.where(big, jnp.asarray(2.0**-k, n2.dtype),
-                     jnp.where(n2 < f.smallest_normal, jnp.asarray(2.0**k, n2.dtype), jnp.asarray(1, n2.dtype)))
+                     jnp.where(n2 < f.smallest_normal / f.eps, jnp.asarray(2.0**k, n2.dtype), jnp.asarray(1, n2.dtype)))
 
 
 def _shared(x: Array) -> Array:

@@ -65,7 +65,8 @@ def test_normalize_at_extreme_scales(quats, dtype):
     q[np.abs(q) < 1e-12] = 0
     ref = np.asarray(jl.quat_normalize(q))
     top = 126 if dtype == np.float32 else 1022
-    for k in (-80, -64, 64, top) if dtype == np.float32 else (-980, -520, 520, top):
+    # 2^-60 (float32) / 2^-500: |q|² normal, but the smaller squares flushed without the rescale
+    for k in (-80, -64, -60, 64, top) if dtype == np.float32 else (-980, -520, -500, 520, top):
         np.testing.assert_array_equal(np.asarray(jl.quat_normalize(q * dtype(2.0) ** k)), ref)
     big = np.finfo(dtype).max
     odd = jnp.asarray([[big, big, 0, -big], [big, 0, 0, 0], [1e-30, 0, 0, -1e-30]], dtype)
