@@ -33,8 +33,6 @@ from ._quaternion import (
     _jit_when_eager,
     _mul_sparse,
     _quat,
-    _range_scale,
-    _rsqrt,
     _safe_atan2,
     _safe_norm,
     _safe_sqrt,
@@ -184,24 +182,17 @@ def expmap_to_quat(r: ArrayLike) -> Float[Array, "*batch 4"]:
     """
     r = _vec(r, "r")
     t2 = _sum_last(r * r)
-    # Beyond θ ~ 4π/eps (1.5e8 in float32) the angle is not resolved to 4π, and above ~1.8e19
-    # θ² overflows (NaN from cos(inf)): there θ is taken modulo 4π (the period of q) from the
-    # norm of r scaled by a power of two, and the direction from that scaled r (no overflow
-    # for any finite r; a θ that itself overflows counts as 0). Decided on max|r_i| (exact, so
-    # every fusion reading the row takes the same branch; θ <= sqrt(3)·max|r_i|). Double
-    # where: the plain path sees θ² = 1 there.
+    # Where θ² overflows (|r| above ~1.8e19 in float32: NaN from cos(inf)), θ is not resolved
+    # to its period 4π by some twelve orders of magnitude, and any rotation is as good as
+    # another: the identity is returned there (finite, zero gradient). Decided on max|r_i|
+    # (exact, so every fusion reading the row agrees; t2 <= 3/4 of the largest number below
+    # it). θ mod 4π from r scaled by a power of two instead took the map from 9.5 to 17-23 ns
+    # per rotation, its VJP from 15 to 52 (10^6 float32).
     m = jnp.maximum(jnp.maximum(jnp.abs(r[..., 0]), jnp.abs(r[..., 1])), jnp.abs(r[..., 2]))
-    far = ~(m <= 2 * math.pi / _eps(r.dtype))
-    w, s = _expmap_ws(jnp.where(far, 1, t2))
-    sc = _range_scale(t2)
-    rs = r * sc[..., None]
-    ns2 = jnp.where(far, _sum_last(rs * rs), 1)
-    inv = _rsqrt(ns2)
-    theta = jnp.sqrt(ns2) / sc
-    half = jnp.where(far & jnp.isfinite(theta), jnp.fmod(jnp.where(far, theta, 0), 4 * math.pi), 0) / 2
-    w = jnp.where(far, jnp.cos(half), w)
-    v = jnp.where(far[..., None], (jnp.sin(half) * inv)[..., None] * rs, s[..., None] * r)
-    return jnp.concatenate([w[..., None], v], axis=-1)
+    big = ~(m <= math.sqrt(float(jnp.finfo(r.dtype).max)) / 2)
+    r = jnp.where(big[..., None], 0, r)
+    w, s = _expmap_ws(jnp.where(big, 0, t2))
+    return jnp.concatenate([w[..., None], s[..., None] * r], axis=-1)
 
 
 @jax.custom_jvp
@@ -274,20 +265,18 @@ def quat_to_mrp(q: ArrayLike) -> Float[Array, "*batch 3"]:
 def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
     """Inverse of :func:`quat_to_mrp`: ``((1 - |p|²), 2p) / (1 + |p|²)``. Smooth everywhere.
 
-    For |p| > 1 it is evaluated as ``-mrp_to_quat(-p / |p|²)`` (the shadow MRP of the same
-    rotation, inside the unit ball; the same quaternion), with ``p / |p|²`` from p scaled by a
-    power of two: |p|² overflowed above ~1.8e19 in float32 (NaN from inf / inf)."""
+    Finite for every finite p (|p|² overflowed above ~1.8e19 in float32: NaN from inf / inf)."""
     p = _vec(p, "p")
+    # ((1 - |p|²), 2p) / (1 + |p|²) with numerator and denominator times s², s a power of two,
+    # 2^-K where |p|² overflows (float32 |p| above ~1.8e19: inf / inf), else 1; there s²
+    # underflows to 0 and q = (-1, 2 s² p / |s p|²), the limit of the formula.
+    f = jnp.finfo(p.dtype)
     p2 = _sum_last(p * p, keepdims=True)
-    out = p2 > 1
-    sc = _range_scale(p2)
+    sc = jnp.where(p2 <= f.max * 2.0**-8, 1, jnp.asarray(2.0 ** -int(0.6 * f.maxexp), p.dtype))
     ps = p * sc
-    ps2 = jnp.where(out, _sum_last(ps * ps, keepdims=True), 1)
-    shadow = -(ps * sc) / ps2  # -p / |p|², |shadow| < 1
-    u = jnp.where(out, shadow, p)
-    u2 = jnp.where(out, _sum_last(u * u, keepdims=True), p2)
-    q = jnp.concatenate([1 - u2, 2 * u], axis=-1) / (1 + u2)
-    return jnp.where(out, -q, q)
+    ps2 = _sum_last(ps * ps, keepdims=True)
+    s2 = sc * sc
+    return jnp.concatenate([s2 - ps2, 2 * sc * ps], axis=-1) / (s2 + ps2)
 
 
 # ----------------------------------------------------------------------------- Euler angles

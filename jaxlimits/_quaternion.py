@@ -318,12 +318,13 @@ def quat_normalize(q: ArrayLike) -> Float[Array, "*batch 4"]:
     however large or small its norm, gives a unit quaternion (q is scaled by a power of two
     first, :func:`_range_scale`)."""
     q = _quat(q)
-    q = q * _range_scale(_sum_last(q * q, keepdims=True))
-    n2 = _sum_last(q * q, keepdims=True)
+    c = [q[..., i] for i in range(4)]
+    sc = _range_scale(sum(ci * ci for ci in c))
+    c = [ci * sc for ci in c]
+    n2 = sum(ci * ci for ci in c)
     ok = (n2 > 0) & jnp.isfinite(n2)
-    safe = jnp.where(ok, q, jnp.array([1, 0, 0, 0], q.dtype))
-    out = safe / jnp.sqrt(_sum_last(safe * safe, keepdims=True))
-    return jnp.where(ok, out, jnp.nan)
+    k = _shared(_rsqrt(jnp.where(ok, n2, 1)))
+    return jnp.stack([jnp.where(ok, ci * k, jnp.nan) for ci in c], axis=-1)  # zero gradient at q = 0
 
 
 def _sign_where(neg: Array, dtype) -> Array:

@@ -78,8 +78,8 @@ def test_normalize_at_extreme_scales(quats, dtype):
 def test_vectors_to_quat_far_out(dtype):
     """``mrp_to_quat`` and ``expmap_to_quat`` of huge vectors: finite unit quaternions with finite
     gradients (|p|², |r|² overflowed: NaN), the MRP one against its formula (evaluated in float64
-    where |p|² is finite there: the same quaternion, sign included). (The expmap angle past
-    4π/eps is not resolved to its period, so no reference is meaningful there.)"""
+    where |p|² is finite there: the same quaternion, sign included). (Where |r|² overflows the
+    expmap angle is not resolved to its period, and the identity is returned.)"""
     rng = np.random.default_rng(3)
     top = 38 if dtype == np.float32 else 307
     d = rng.normal(size=(400, 3))
