@@ -86,11 +86,11 @@ def _range_scale(n2: Array) -> Array:
     rounding of unit scale, where n2 over- or underflows (float32 |c| above ~1.8e19 or below
     ~1e-19) or loses the smaller squares.
 
-    Used by :func:`quat_normalize` and the vector-to-quaternion maps, not inside the limits'
-    clamps: there the extra compares, selects and products, re-evaluated in every fusion that
-    reads the normalized q, took the float32 SwingTwist qvec clamp at 10^6 rotations from
-    20–26 to 42–45 ns (4 alternating rounds); the exponent bits of max|c_i| instead made the
-    Hinge clamp + VJP 5.8 -> 155–178 ns (XLA's fused kernel ran about 30 times slower).
+    Used by :func:`quat_normalize`, not inside the limits' clamps: there the extra compares,
+    selects and products, re-evaluated in every fusion that reads the normalized q, took the
+    float32 SwingTwist qvec clamp at 10^6 rotations from 20–26 to 42–45 ns (4 alternating
+    rounds); the exponent bits of max|c_i| instead made the Hinge clamp + VJP 5.8 -> 155–178
+    ns (XLA's fused kernel ran about 30 times slower).
     """
     f = jnp.finfo(n2.dtype)
     k = int(0.6 * f.maxexp)
