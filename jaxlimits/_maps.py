@@ -32,6 +32,7 @@ from ._quaternion import (
     _eps,
     _jit_when_eager,
     _mul_sparse,
+    _overflow_scale,
     _quat,
     _safe_atan2,
     _safe_norm,
@@ -270,9 +271,7 @@ def mrp_to_quat(p: ArrayLike) -> Float[Array, "*batch 4"]:
     # ((1 - |p|²), 2p) / (1 + |p|²) with numerator and denominator times s², s a power of two,
     # 2^-K where |p|² overflows (float32 |p| above ~1.8e19: inf / inf), else 1; there s²
     # underflows to 0 and q = (-1, 2 s² p / |s p|²), the limit of the formula.
-    f = jnp.finfo(p.dtype)
-    p2 = _sum_last(p * p, keepdims=True)
-    sc = jnp.where(p2 <= f.max * 2.0**-8, 1, jnp.asarray(2.0 ** -int(0.6 * f.maxexp), p.dtype))
+    sc = _overflow_scale(_sum_last(p * p, keepdims=True))
     ps = p * sc
     ps2 = _sum_last(ps * ps, keepdims=True)
     s2 = sc * sc

@@ -93,10 +93,16 @@ def _range_scale(n2: Array) -> Array:
     ns (XLA's fused kernel ran about 30 times slower).
     """
     f = jnp.finfo(n2.dtype)
-    k = int(0.6 * f.maxexp)
-    big = ~(n2 <= f.max * 2.0**-8)  # 2^8 of headroom for the caller's further sums
-    return jnp.where(big, jnp.asarray(2.0**-k, n2.dtype),
-                     jnp.where(n2 < f.smallest_normal / f.eps, jnp.asarray(2.0**k, n2.dtype), jnp.asarray(1, n2.dtype)))
+    up = jnp.asarray(2.0 ** int(0.6 * f.maxexp), n2.dtype)
+    return jnp.where(n2 < f.smallest_normal / f.eps, up, _overflow_scale(n2))
+
+
+def _overflow_scale(n2: Array) -> Array:
+    """The downward half of :func:`_range_scale`: 2^-K where ``n2`` is above the largest finite
+    number / 256 (2^8 of headroom for the caller's further sums), inf or NaN, else 1."""
+    f = jnp.finfo(n2.dtype)
+    down = jnp.asarray(2.0 ** -int(0.6 * f.maxexp), n2.dtype)
+    return jnp.where(n2 <= f.max * 2.0**-8, jnp.asarray(1, n2.dtype), down)
 
 
 def _shared(x: Array) -> Array:
