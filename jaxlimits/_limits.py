@@ -48,8 +48,7 @@ from ._maps import (
     _expmap_scale_unit,
     _expmap_ws,
     _parse_seq,
-    _qvec_w,
-    qvec_to_quat,
+    _qvec_w_moved,
 )
 from ._projection import (
     _project_parts,
@@ -350,19 +349,20 @@ def _swing_to_space(s: Array, jk: tuple[int, int], space: str) -> Array:
     return jnp.stack([a * k, b * k], -1)
 
 
-def _space_to_swing(u: Array, axis: int, jk: tuple[int, int], space: str) -> list:
+def _space_to_swing(u: Array, axis: int, jk: tuple[int, int], space: str, s: tuple) -> list:
     """2D swing-space point ``(..., 2)`` -> swing quaternion as 4 components, ``None`` (a
-    structural zero) for the twist-axis one, for ``_mul_sparse``."""
+    structural zero) for the twist-axis one, for ``_mul_sparse``. ``s``: the swing's 4
+    components before the clamp (qvec: w from them by :func:`_qvec_w_moved`)."""
     u0, u1 = u[..., 0], u[..., 1]
-    n2 = u0 * u0 + u1 * u1
     if space == "qvec":
-        w, c0, c1 = _qvec_w(n2), u0, u1
+        w, c0, c1 = _qvec_w_moved(s[0], (s[1 + jk[0]], s[1 + jk[1]]), (u0, u1)), u0, u1
     elif space == "mrp":
+        n2 = u0 * u0 + u1 * u1
         k = _shared(1 / (1 + n2))
         w, c0, c1 = (1 - n2) * k, 2 * u0 * k, 2 * u1 * k
     else:
-        w, s = _expmap_ws(n2)
-        c0, c1 = s * u0, s * u1
+        w, k = _expmap_ws(u0 * u0 + u1 * u1)
+        c0, c1 = k * u0, k * u1
     out = [w, None, None, None]
     out[1 + jk[0]], out[1 + jk[1]] = c0, c1
     return out
@@ -421,9 +421,11 @@ class JointLimit(eqx.Module):
     def contains(self, q: ArrayLike, atol: float | None = None) -> Bool[Array, "*batch"]:
         """``violation(q) <= atol`` (radians, may broadcast).
 
-        Default ``16·sqrt(eps)`` (float32: 5.5e-3 rad, float64: 2.4e-7 rad): limits that rebuild
-        w = sqrt(1 - |v|²) from a quaternion vector resolve rotations near angle π only to about
-        sqrt(eps), so ``contains(clamp(q))`` holds everywhere with this default.
+        Default ``16·sqrt(eps)`` (float32: 5.5e-3 rad, float64: 2.4e-7 rad): the limits that
+        clamp a quaternion vector rebuild the clamped rotation's w from it, which near angle π
+        is resolved only to about sqrt(eps) where the clamp moved the point (a boundary at or
+        next to π; admissible rotations come back unchanged, see ``_qvec_w_moved``), so
+        ``contains(clamp(q))`` holds everywhere with this default.
         """
         v = self.violation(q)
         return v <= (16 * math.sqrt(_eps(v.dtype)) if atol is None else atol)
@@ -899,7 +901,10 @@ class _SwingTwistBase(JointLimit):
         dtype = q.dtype
         qc = [q[..., i] for i in range(4)]
         if self.frame is not None:  # F* ⊗ q, and F ⊗ out below, on component lists
-            f = self.frame.astype(dtype)
+            # normalized: the swing is then a unit quaternion for any F, also when a derivative
+            # moves F off the unit sphere (_qvec_w_moved's tangent relies on it; F's gradient is
+            # then the one tangent to the sphere)
+            f = quat_normalize(self.frame.astype(dtype))
             fc = [f[..., i] for i in range(4)]
             qc = _mul_sparse([fc[0], -fc[1], -fc[2], -fc[3]], qc)
         # q's components written out once, component-major (_stacked: one (4, n) pass), with a
@@ -934,7 +939,7 @@ class _SwingTwistBase(JointLimit):
         twist = [None] * 4
         twist[0], twist[1 + axis] = clamp_half_angle(tw * tw_sign, tp * tw_sign, tl[..., 0], tl[..., 1])
         u = _stored_tangent(self._project_swing(_swing_to_space(s, jk, self.space)))
-        sc = _space_to_swing(u, axis, jk, self.space)
+        sc = _space_to_swing(u, axis, jk, self.space, s)
         # Component lists with structural zeros: 8 of the 16 products, and reverse mode does not
         # carry cotangents for the zeros through stacks and slices.
         cols = _mul_sparse(sc, twist) if swing_first else _mul_sparse(twist, sc)
@@ -1006,7 +1011,8 @@ class EllipticCylinder(JointLimit):
         twist_axis: ``"x"``, ``"y"`` or ``"z"`` (static).
 
     If the two clamps together leave the unit ball (|v| > 1, only when both limits exceed
-    90°), the swing part is shrunk onto it, keeping the twist component; w = sqrt(1 - |v|²).
+    90°), the swing part is shrunk onto it, keeping the twist component; w = sqrt(1 - |v|²),
+    computed from q's own w (``_qvec_w_moved``: admissible rotations come back unchanged).
     At w = 0 (angle π) v and -v are the same rotation and the closer of their two clamps is
     returned (for w <= 4·sqrt(eps)).
     """
@@ -1031,7 +1037,7 @@ class EllipticCylinder(JointLimit):
     def _clamp(self, q):
         return _closer_of_antipodes(q, self._clamp_vec)
 
-    def _clamp_vec(self, v):
+    def _clamp_vec(self, w, v):
         dtype = v.dtype
         axis = _axis_index(self.twist_axis)
         jk = ((axis + 1) % 3, (axis + 2) % 3)
@@ -1050,7 +1056,8 @@ class EllipticCylinder(JointLimit):
         u = jnp.where(big[..., None], u * shrink[..., None], u)
         comp = [None, None, None]
         comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
-        return qvec_to_quat(jnp.stack(comp, -1))
+        w = _qvec_w_moved(w, jnp.unstack(v, axis=-1), comp)
+        return jnp.stack([w, *comp], -1)
 
 
 def _near_angle_pi(q: Array) -> Array:
@@ -1074,7 +1081,7 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
 
     def step(carry, s):
         o_prev, d_prev = carry
-        o = clamp_vec(s * v)
+        o = clamp_vec(q[..., 0], s * v)
         d = jnp.abs(_sum_last(q * o))
         use = (s > 0) | (near0 & (d > d_prev))  # the +v clamp first, then -v where closer at w = 0
         return (jnp.where(use[..., None], o, o_prev), jnp.where(use, d, d_prev)), None
@@ -1084,11 +1091,15 @@ def _closer_of_antipodes(q: Array, clamp_vec) -> Array:
     return out
 
 
-def _vec_to_quat_onto_ball(v: Array) -> Array:
-    n2 = _sum_last(v * v, keepdims=True)
+def _vec_to_quat_onto_ball(w: Array, v: Array, c: Array) -> Array:
+    """The quaternion with vector part c ``(..., 3)`` (pulled onto the unit ball where rounding
+    left it outside), a moved copy of the vector part v of the unit quaternion (w, v): w by
+    :func:`_qvec_w_moved`."""
+    n2 = _sum_last(c * c, keepdims=True)
     big = n2 > 1
-    v = jnp.where(big, v * _rsqrt(jnp.where(big, n2, 1)), v)
-    return qvec_to_quat(v)
+    c = jnp.where(big, c * _rsqrt(jnp.where(big, n2, 1)), c)
+    w = _qvec_w_moved(w, jnp.unstack(v, axis=-1), jnp.unstack(c, axis=-1))
+    return jnp.concatenate([w[..., None], c], -1)
 
 
 class Ellipsoid(JointLimit):
@@ -1124,7 +1135,7 @@ class Ellipsoid(JointLimit):
         big = n2 > 1
         k = jnp.where(big, _rsqrt(jnp.where(big, n2, 1)), 1)
         cs = [x * k for x in cs]
-        return _stacked(_qvec_w(sum(x * x for x in cs)), *cs)
+        return _stacked(_qvec_w_moved(q[..., 0], [q[..., i] for i in (1, 2, 3)], cs), *cs)
 
 
 # ----------------------------------------------------------------------------- convex hulls (GJK)
@@ -1233,8 +1244,9 @@ def _hull_clamp_flat(q: Array, hull: Polytope, filler: Array, max_iters: int) ->
     v = q[:, 1:]
     near0 = _near_angle_pi(q)
     alt = jnp.where(near0[:, None], -v, filler)
-    c = project_convex(jnp.concatenate([v, alt]), hull, max_iters=max_iters)
-    o, o_alt = jnp.split(_vec_to_quat_onto_ball(c), 2)
+    p = jnp.concatenate([v, alt])
+    c = project_convex(p, hull, max_iters=max_iters)
+    o, o_alt = jnp.split(_vec_to_quat_onto_ball(jnp.concatenate([q[:, 0], q[:, 0]]), p, c), 2)
     closer = near0 & (jnp.abs(_sum_last(q * o_alt)) > jnp.abs(_sum_last(q * o)))
     return jnp.where(closer[:, None], o_alt, o)
 

@@ -88,6 +88,41 @@ def _qvec_w(n2: Array) -> Array:
     return _safe_sqrt(1 - n2)
 
 
+@jax.custom_jvp
+def _qvec_w_moved(w: Array, v, c) -> Array:
+    """The scalar part sqrt(1 - |c|²) of the quaternion with vector part c, where c is a moved
+    copy of the vector part v of a unit quaternion (w, v) (v, c: sequences of components):
+    ``sqrt(w² + Σ (v_i - c_i)(v_i + c_i))``, 0 where that is negative.
+
+    Equal to sqrt(1 - |c|²) on the unit sphere, but it is w itself where c = v (a clamp gives
+    admissible rotations back unchanged) and keeps the relative precision of w near angle π,
+    where 1 - |c|² resolves w only to about eps/w: admissible rotations within 0.5 rad of π
+    had moved by up to 240-680 eps (float32 6e-5, float64 5e-10), the volume limits'
+    gradients there had been off by up to 4e5 eps relative (now 1e3). Where the clamp moved
+    the point, the error is about as before (errors against the float64 clamp, float32, near
+    π: Ellipsoid 5.8e-6 -> 6.6e-6, EllipticCylinder 3.0e-5 -> 2.8e-5, SwingTwist 4.3e-6 ->
+    3.4e-6).
+
+    Its tangent is written out (a custom JVP) as -c·dc / w' (0 at w' = 0), the tangent of
+    sqrt(1 - |c|²) with the accurate w': for a unit (w, v) whose tangent keeps it unit,
+    w dw + v·dv = 0. The callers pass such a (w, v): the normalized q, or the swing of the
+    normalized q in a normalized frame. So reverse mode carries no cotangent to w and v
+    (the full tangent cost the float32 Ellipsoid clamp + VJP 24 ns more, measured in
+    experiments/PERFORMANCE.md, "w near angle π").
+    """
+    return _safe_sqrt(w * w + sum((a - b) * (a + b) for a, b in zip(v, c, strict=True)))
+
+
+@_qvec_w_moved.defjvp
+def _qvec_w_moved_jvp(primals, tangents):
+    w, v, c = primals
+    dc = tangents[2]
+    out = _qvec_w_moved(w, v, c)
+    pos = out > 0
+    inv = jnp.where(pos, 1 / jnp.where(pos, out, 1), 0)
+    return out, -sum(a * da for a, da in zip(c, dc, strict=True)) * inv
+
+
 # ----------------------------------------------------------------------------- axis-angle / expmap
 
 

@@ -458,6 +458,43 @@ def test_limits_at_pi_on_the_singular_set(dtype):
         assert _finite(g), lim
 
 
+def _near_pi(n, seed, dtype):
+    """Unit rotations by π - d, d log-uniform in [3e-3, 0.5] (w = sin(d/2) >= 1.5e-3, above the
+    4·sqrt(eps) where float32 clamps also try -v), random axes, canonical."""
+    rng = np.random.default_rng(seed)
+    ax = rng.normal(size=(n, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    ang = PI - 10 ** rng.uniform(-2.5, -0.3, (n, 1))
+    return np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * ax], 1).astype(dtype)
+
+
+_VJP = jax.jit(lambda lim, x, w: jax.vjp(lim.clamp, x)[1](w)[0])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_admissible_rotations_near_pi_come_back_unchanged(dtype):
+    """Limits that contain every rotation, on rotations within 0.5 rad of π: the clamp is q itself
+    to a few eps, and its gradient the normalization's. (w had been rebuilt as sqrt(1 - |c|²),
+    which resolves it only to about eps/w: admissible rotations moved by up to 6e-5 in float32
+    and 5e-10 in float64, 240-680 eps, and the volume limits' gradients were off by up to 4e5
+    eps relative; now w' = sqrt(w² + Σ (v_i - c_i)(v_i + c_i)), see _maps._qvec_w_moved.)"""
+    eps = np.finfo(dtype).eps
+    q = _near_pi(PAD, 11, dtype)
+    qn = np.asarray(jl.quat_normalize(q))
+    w = np.random.default_rng(12).normal(size=q.shape).astype(dtype)
+    g_ref = np.asarray(jax.vjp(jl.quat_normalize, jnp.asarray(q))[1](jnp.asarray(w))[0], np.float64)
+    volume = [jl.Ellipsoid((PI, PI, PI)), jl.EllipticCylinder((-PI, PI), (PI, PI), twist_axis="y")]
+    swing = [jl.SwingTwist((-PI, PI), (PI, PI)),
+             jl.SwingTwist((-PI, PI), (PI, PI), twist_axis="z", order="twist_swing")]
+    for lim in volume + swing:
+        c = forward(lim, q)[0]
+        assert np.abs(c - qn).max() <= 8 * eps, lim
+    for lim in volume:  # (SwingTwist's gradient here is bounded by the decomposition's conditioning)
+        g = np.asarray(_VJP(lim, q, w), np.float64)
+        rel = np.abs(g - g_ref).max(1) / np.abs(g_ref).max(1)
+        assert rel.max() <= 1e4 * eps, (lim, rel.max() / eps)
+
+
 # Powers of two within the scales the README states for non-unit q (float32 |q| in about
 # 1e-9..1e9, float64 1e-75..1e75), where every product of the normalization stays normal.
 _SCALES = {np.float32: [-30, -10, 10, 30], np.float64: [-249, -100, 100, 249]}
