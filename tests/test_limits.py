@@ -138,15 +138,19 @@ def test_wide_limits_change_nothing(kind, dtype):
             lim = jl.SwingTwist((-PI, PI), (PI, PI), space=space, order=order)
         else:
             lim = wide[kind]
-        q = np.concatenate([random_quats(5000, seed=3), singular_quats()])
+        q = np.concatenate([random_quats(5000, seed=3), singular_quats(), _near_pi(500, 4, np.float64)])
     tol = _tol(dtype)
     c = lim.clamp(jnp.asarray(q, dtype))
     err = quat_close_up_to_sign(c, q)
     if kind in ("euler",):
         err = err[np.abs(np.asarray(jl.quat_to_euler(jnp.asarray(q), "XYZ"))[:, 1]) < PI / 2 - 1e-3]
-    # qvec -> quat recovers w only to sqrt(eps) next to angle π (see qvec_to_quat)
+    # The clamp keeps q's own w (_qvec_w_moved), so the plain tolerance holds down to w =
+    # 4·sqrt(eps) (before, with w rebuilt as sqrt(1 - |v|²), it took tol + 8·eps/w). Below it,
+    # where the ball's boundary (radii at π) meets q, the projection's rounding of |v| = 1 moves
+    # w by up to sqrt(eps) (see qvec_to_quat), and float32 also tries -v.
+    eps = np.finfo(dtype).eps
     w = np.abs(np.asarray(q)[:, 0])
-    bound = tol + np.minimum(np.sqrt(8 * np.finfo(dtype).eps), 8 * np.finfo(dtype).eps / np.maximum(w, 1e-300))
+    bound = np.where(w >= 4 * np.sqrt(eps), tol, tol + np.sqrt(8 * eps))
     if kind != "euler":
         assert np.all(err <= bound[: len(err)])
     else:
