@@ -108,9 +108,12 @@ def _qvec_w_moved(w: Array, v, c) -> Array:
     w dw + v·dv = 0. The callers pass such a (w, v): the normalized q, or the swing of the
     normalized q in a normalized frame. So reverse mode carries no cotangent to w and v
     (the full tangent cost the float32 Ellipsoid clamp + VJP 24 ns more, measured in
-    experiments/PERFORMANCE.md, "w near angle π").
+    experiments/PERFORMANCE.md, "w near angle π"). The primal is a plain sqrt of a maximum:
+    no derivative passes through it, and the double where of ``_safe_sqrt`` there had taken
+    XLA's flop estimate of a one-rotation EllipticCylinder clamp + VJP from 989 to 1027, over
+    the 1000 up to which PJRT runs a call inline (now 936).
     """
-    return _safe_sqrt(w * w + sum((a - b) * (a + b) for a, b in zip(v, c, strict=True)))
+    return jnp.sqrt(jnp.maximum(w * w + sum((a - b) * (a + b) for a, b in zip(v, c, strict=True)), 0))
 
 
 @_qvec_w_moved.defjvp
