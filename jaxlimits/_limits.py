@@ -1056,7 +1056,9 @@ class EllipticCylinder(JointLimit):
         u = jnp.where(big[..., None], u * shrink[..., None], u)
         comp = [None, None, None]
         comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
-        w = _qvec_w_moved(w, jnp.unstack(v, axis=-1), comp)
+        # shrunk onto the unit ball: w is 0 there (from q's w and v it would be the rounding of
+        # |q|² - 1, up to sqrt(2 eps), and a re-clamp took such rows for angle ~π - 2 sqrt(eps))
+        w = jnp.where(big, 0, _qvec_w_moved(w, jnp.unstack(v, axis=-1), comp))
         return jnp.stack([w, *comp], -1)
 
 
