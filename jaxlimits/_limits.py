@@ -976,7 +976,8 @@ class SwingTwist(_SwingTwistBase):
         order: ``"swing_twist"`` (q = swing ⊗ twist) or ``"twist_swing"`` (q = twist ⊗ swing).
         frame: optional constant unit quaternion F that places the limit in the joint frame
             (offset cones): the limit applies to ``F* ⊗ q`` and the result is mapped back by
-            ``F ⊗ ·``, so the limit's centre is F and its axes are F's.
+            ``F ⊗ ·``, so the limit's centre is F and its axes are F's. F is normalized
+            inside the clamp, so its gradient is the one tangent to the unit sphere.
     """
 
     swing: Array  # (..., 2, 2): [swing axis][negative side, positive side], radians
