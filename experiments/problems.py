@@ -154,6 +154,15 @@ def _axes(rng, n):
     return a / np.linalg.norm(a, axis=1, keepdims=True)
 
 
+def near_pi_quats(n: int, seed: int = 0) -> np.ndarray:
+    """Unit rotations by π - d, d log-uniform in [3e-3, 0.5] (w = sin(d/2) >= 1.5e-3, above the
+    4·sqrt(eps) where float32 clamps also try -v), random axes, canonical, float64."""
+    rng = np.random.default_rng(seed)
+    ax = _axes(rng, n)
+    ang = np.pi - 10 ** rng.uniform(-2.5, -0.3, (n, 1))
+    return np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * ax], 1)
+
+
 def singular_quats(seed: int = 1) -> np.ndarray:
     """Identity, tiny angles, angles near and at π, w = 0, the x-swing singularity (w = x = 0),
     rotations about the coordinate axes, gimbal locks of every Euler sequence, and negatives."""

@@ -1058,7 +1058,10 @@ class EllipticCylinder(JointLimit):
         comp = [None, None, None]
         comp[axis], comp[jk[0]], comp[jk[1]] = vt, u[..., 0], u[..., 1]
         # shrunk onto the unit ball: w is 0 there (from q's w and v it would be the rounding of
-        # |q|² - 1, up to sqrt(2 eps), and a re-clamp took such rows for angle ~π - 2 sqrt(eps))
+        # |q|² - 1, up to sqrt(2 eps), and a re-clamp took such rows for angle ~π - 2 sqrt(eps)).
+        # An admissible q with w below ~sqrt(eps), whose |v|² rounds past room, also gets w = 0
+        # (it moves by ~2w, within contains' default atol); zeroing only where the shrink moved
+        # the point by more than 8 eps took the largest float32 re-clamp violation 2.8e-4 -> 1.2e-3.
         w = jnp.where(big, 0, _qvec_w_moved(w, jnp.unstack(v, axis=-1), comp))
         return jnp.stack([w, *comp], -1)
 

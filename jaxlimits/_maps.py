@@ -111,7 +111,8 @@ def _qvec_w_moved(w: Array, v, c) -> Array:
     experiments/PERFORMANCE.md, "w near angle π"). The primal is a plain sqrt of a maximum:
     no derivative passes through it, and the double where of ``_safe_sqrt`` there had taken
     XLA's flop estimate of a one-rotation EllipticCylinder clamp + VJP from 989 to 1027, over
-    the 1000 up to which PJRT runs a call inline (now 936).
+    the 1000 up to which PJRT runs a call inline (936 without it; 868 with the cylinder's w = 0
+    where it shrinks the point onto the unit ball).
     """
     return jnp.sqrt(jnp.maximum(w * w + sum((a - b) * (a + b) for a, b in zip(v, c, strict=True)), 0))
 

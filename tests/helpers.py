@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.problems import all_seqs, random_quats, singular_quats  # noqa: F401
+from experiments.problems import all_seqs, near_pi_quats, random_quats, singular_quats  # noqa: F401
 
 # Tolerances named by the acceptance criteria.
 TOL = {np.float32: 1e-5, np.float64: 1e-12}

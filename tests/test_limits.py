@@ -13,6 +13,7 @@ from helpers import (
     fd_jacobian,
     forward,
     forward_and_grad,
+    near_pi_quats,
     quat_close_up_to_sign,
     random_quats,
     scan_lengths,
@@ -138,7 +139,7 @@ def test_wide_limits_change_nothing(kind, dtype):
             lim = jl.SwingTwist((-PI, PI), (PI, PI), space=space, order=order)
         else:
             lim = wide[kind]
-        q = np.concatenate([random_quats(5000, seed=3), singular_quats(), _near_pi(500, 4, np.float64)])
+        q = np.concatenate([random_quats(5000, seed=3), singular_quats(), near_pi_quats(500, 4)])
     tol = _tol(dtype)
     c = lim.clamp(jnp.asarray(q, dtype))
     err = quat_close_up_to_sign(c, q)
@@ -462,16 +463,6 @@ def test_limits_at_pi_on_the_singular_set(dtype):
         assert _finite(g), lim
 
 
-def _near_pi(n, seed, dtype):
-    """Unit rotations by π - d, d log-uniform in [3e-3, 0.5] (w = sin(d/2) >= 1.5e-3, above the
-    4·sqrt(eps) where float32 clamps also try -v), random axes, canonical."""
-    rng = np.random.default_rng(seed)
-    ax = rng.normal(size=(n, 3))
-    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-    ang = PI - 10 ** rng.uniform(-2.5, -0.3, (n, 1))
-    return np.concatenate([np.cos(ang / 2), np.sin(ang / 2) * ax], 1).astype(dtype)
-
-
 _VJP = jax.jit(lambda lim, x, w: jax.vjp(lim.clamp, x)[1](w)[0])
 
 
@@ -483,7 +474,7 @@ def test_admissible_rotations_near_pi_come_back_unchanged(dtype):
     and 5e-10 in float64, 240-680 eps, and the volume limits' gradients were off by up to 4e5
     eps relative; now w' = sqrt(w² + Σ (v_i - c_i)(v_i + c_i)), see _maps._qvec_w_moved.)"""
     eps = np.finfo(dtype).eps
-    q = _near_pi(PAD, 11, dtype)
+    q = near_pi_quats(PAD, 11).astype(dtype)
     qn = np.asarray(jl.quat_normalize(q))
     w = np.random.default_rng(12).normal(size=q.shape).astype(dtype)
     g_ref = np.asarray(jax.vjp(jl.quat_normalize, jnp.asarray(q))[1](jnp.asarray(w))[0], np.float64)
