@@ -8,7 +8,7 @@ import pytest
 
 import jaxlimits as jl
 from experiments import __main__ as demo
-from experiments import accuracy, bench, bench_convex, bench_projection
+from experiments import accuracy, bench, bench_convex, bench_projection, optimize
 from experiments.output import RESULTS
 from jaxlimits._projection import _FIRST
 
@@ -70,6 +70,25 @@ def test_bench_projection_quick():
         assert e[-1] <= e[0]  # more steps per frame, closer
     with open(os.path.join(RESULTS, "bench_projection_quick.json")) as f:
         assert json.load(f)["quick"] is True
+
+
+def test_optimize_quick():
+    res = optimize.main(["--quick"])
+    rows = {(r["limit"], r["recipe"]): r for r in res["rows"]}
+    assert set(rows) == {(n, r) for n in ("SwingTwist qvec", "Ellipsoid") for r in optimize.RECIPES}
+    runs = res["problems"] * res["starts"]
+    for r in rows.values():
+        assert r["nonfinite"] == 0 and r["seconds"] > 0
+        assert 0 <= r["not_local_min"] <= 1 and 0 <= r["misses_global"] <= 1
+    # what the README says of the recipes, on the quick sizes: the exact penalty ends at local
+    # minima, on the limit; the layer alone stops at more points that are none (q outside, where
+    # the clamp's derivative drops the directions back inside); a clamp after each step at most
+    for name in ("SwingTwist qvec", "Ellipsoid"):
+        exact, layer, pgd = (rows[(name, r)] for r in ("layer + mu*violation", "layer", "clamp each step"))
+        assert exact["not_local_min"] <= 4 / runs and exact["median_violation"] <= 1e-5
+        assert layer["not_local_min"] > exact["not_local_min"] and layer["median_violation"] > 0.1
+        assert pgd["not_local_min"] > layer["not_local_min"]
+    assert os.path.exists(os.path.join(RESULTS, "optimize_quick.json"))
 
 
 def test_bench_convex_quick():
