@@ -420,7 +420,12 @@ class JointLimit(eqx.Module):
         """The admissible rotation closest to q in this limit's space; ``(..., 4)`` canonical.
 
         q's batch axes broadcast with the limit's (a limit per joint ``(J,)`` against q
-        ``(frames, J, 4)``); the result has the broadcast batch shape."""
+        ``(frames, J, 4)``); the result has the broadcast batch shape.
+
+        Outside the limit its derivative keeps only the directions along the boundary, so an
+        optimizer over q through the clamp alone can stop outside, where going back in would
+        help: add ``violation(q)`` to the loss (README, "A limit inside an optimizer";
+        ``experiments.optimize``)."""
         return _batched(self, type(self)._clamp_out, _quat(q), 1)
 
     @_jit_when_eager()
