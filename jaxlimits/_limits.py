@@ -411,9 +411,7 @@ class JointLimit(eqx.Module):
         return _canonical_output(qn, self._clamp(qn))
 
     def _violation(self, q: Array) -> Array:
-        qn = _prepare(q)
-        v = quat_angle(quat_mul(quat_conj(qn), self._clamp(qn)))
-        return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
+        return _violation_of(_prepare(q), self._clamp)
 
     @_jit_when_eager()
     def clamp(self, q: ArrayLike) -> Float[Array, "*batch 4"]:
@@ -448,6 +446,13 @@ class JointLimit(eqx.Module):
             return v <= 16 * math.sqrt(_eps(v.dtype))
         _check_batches(("q", v, 0), ("atol", atol, 0))
         return v <= atol
+
+
+def _violation_of(qn: Array, clamp) -> Array:
+    """The violation: the angle between canonical unit ``qn`` and its clamp ``clamp(qn)``
+    (either sign), NaN where qn is."""
+    v = quat_angle(quat_mul(quat_conj(qn), clamp(qn)))
+    return jnp.where(jnp.isnan(qn[..., 0]), jnp.nan, v)
 
 
 # Along a minor batch axis shorter than this XLA's CPU loops ran slowly (see _batched).
@@ -797,6 +802,9 @@ class EulerBox(JointLimit):
     def _clamp_out(self, q):
         return _euler_box_clamp(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)
 
+    def _violation(self, q):
+        return _euler_box_violation(q, self.lower.astype(q.dtype), self.upper.astype(q.dtype), self.seq)
+
 
 def _euler_box_parts(qn: Array, lower: Array, upper: Array, seq: str, store: bool = False) -> tuple[Array, tuple]:
     """``EulerBox._clamp`` of canonical unit ``qn``: the clamped rotation ``(..., 4)`` (not
@@ -874,6 +882,43 @@ def _euler_box_clamp_jvp(seq, primals, tangents):
     if not _is_zero(dq):
         tan = tan + _euler_box_q_tangent(q, dq, out, aux, seq)
     return out, tan
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _euler_box_violation(q: Array, lower: Array, upper: Array, seq: str) -> Array:
+    """``EulerBox.violation``: the base class's value (the angle to ``_clamp``'s rotation), its
+    tangent through the clamp's written-out derivative (:func:`_euler_box_clamp`) instead of
+    autodiff through ``_clamp``. A/B, 10^5 float32 rotations, ns per rotation, interleaved,
+    best of 15, two processes: the gradient of ``f(clamp(q)) + violation(q)`` (README, "A limit
+    inside an optimizer") 279–310 -> 96–141 (the layer alone 43), of the violation alone 98–143
+    -> 82–99; gradients within 1.3e-5 relative where they exceed 1e-3 (near gimbal lock, entries
+    ~200), ~1e-7 instead of 0 inside (the clamp's rounding). Along the limits' tangents alone
+    (no tangent of q) it is autodiff through the value, as before: that way was faster there
+    (the gradient w.r.t. the limit 31 against 41). Hinge, whose clamp also has a written-out
+    derivative, was slower so (the violation's gradient 16 -> 50)."""
+    return _euler_box_violation_value(q, lower, upper, seq)
+
+
+def _euler_box_violation_value(q, lower, upper, seq):
+    return _violation_of(_prepare(q), lambda qn: _euler_box_parts(qn, lower, upper, seq)[0])
+
+
+@functools.partial(_euler_box_violation.defjvp, symbolic_zeros=True)
+def _euler_box_violation_jvp(seq, primals, tangents):
+    live = [i for i, t in enumerate(tangents) if not _is_zero(t)]
+
+    def f(*args):  # the violation along the arguments with a tangent, the others fixed
+        a = list(primals)
+        for i, x in zip(live, args):
+            a[i] = x
+        if _is_zero(tangents[0]):
+            return _euler_box_violation_value(*a, seq)
+        return _violation_of(_prepare(a[0]), lambda _: _euler_box_clamp(*a, seq))
+
+    if not live:
+        out = _euler_box_violation_value(*primals, seq)
+        return out, jnp.zeros_like(out)
+    return jax.jvp(f, [primals[i] for i in live], [tangents[i] for i in live])
 
 
 def _euler_box_q_tangent(q, dq, out, aux, seq):
