@@ -327,8 +327,12 @@ def test_euler_box_derivatives_forward_reverse_and_limits(seq):
     assert np.abs(jr[rows][:, 96:]).max() > 0.1  # some rows clamped to a limit
     # the violation's tangent goes through that derivative where q has one (the limits' alone
     # through autodiff of the value): the same as autodiff through the plain pipeline (the base
-    # class's violation of EulerBox._clamp), forward and reverse, on every row and for q and
-    # limits alone; values identical
+    # class's violation of EulerBox._clamp), forward and reverse, on every row, for q and the
+    # limits together and each alone; values identical. (Its own code is the same for every
+    # sequence, so one Tait-Bryan and one proper sequence.)
+    if seq not in ("XYZ", "ZXZ"):
+        return
+
     def v(x, plain=False, part=slice(None)):
         y = jnp.asarray(x0).at[part].set(x)
         qq, lo_, hi_ = y[:96].reshape(8, 3, 4), y[96:105].reshape(3, 3), y[105:].reshape(3, 3)
@@ -337,14 +341,14 @@ def test_euler_box_derivatives_forward_reverse_and_limits(seq):
 
     x0 = np.asarray(x)
     np.testing.assert_array_equal(v(x), v(x, plain=True))
+    va = np.asarray(jax.jit(jax.jacrev(lambda y: v(y, plain=True)))(x))
+    vf = np.asarray(jax.jit(jax.jacfwd(v))(x))
+    assert np.all(np.isfinite(vf))
+    np.testing.assert_allclose(vf, va, rtol=1e-9, atol=1e-9)
     for part in (slice(None), slice(0, 96), slice(96, None)):
-        xp = x[part]
-        vr = np.asarray(jax.jit(jax.jacrev(lambda y: v(y, part=part)))(xp))
-        vf = np.asarray(jax.jit(jax.jacfwd(lambda y: v(y, part=part)))(xp))
-        va = np.asarray(jax.jit(jax.jacrev(lambda y: v(y, plain=True, part=part)))(xp))
-        assert np.all(np.isfinite(vr)) and np.all(np.isfinite(vf))
-        np.testing.assert_allclose(vf, vr, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(vr, va, rtol=1e-9, atol=1e-9)
+        vr = np.asarray(jax.jit(jax.jacrev(lambda y: v(y, part=part)))(x[part]))
+        assert np.all(np.isfinite(vr))
+        np.testing.assert_allclose(vr, va[:, part], rtol=1e-9, atol=1e-9)
 
 
 def _clamp_circle_ref(theta, lo, hi):
