@@ -913,6 +913,7 @@ def _euler_box_violation_jvp(seq, primals, tangents):
             a[i] = x
         if _is_zero(tangents[0]):
             return _euler_box_violation_value(*a, seq)
+        # the written-out clamp takes q itself (it normalizes q inside), not the normalized qn
         return _violation_of(_prepare(a[0]), lambda _: _euler_box_clamp(*a, seq))
 
     if not live:
